@@ -1,0 +1,1 @@
+"""Raw Lyft / nuScenes logs to geographically disjoint KITTI-format sets with traversal indexes."""
