@@ -1,0 +1,396 @@
+"""Aggregation of repeated traversals, and the radius index the PP score queries.
+
+MODEST compares each scan of an *origin* frame with the other passes of the same
+place (``traversals.jsonl``): a traversal is the union of its scans (one every 2 m over
+the window ahead of the origin), brought into a common frame through the world poses
+(``pose/ID.txt`` is LiDAR-to-world).
+
+Two implementations:
+
+* the reference, :func:`aggregate_traversal`, does what the paper says: every scan of
+  the traversal transformed into the origin's LiDAR frame, concatenated;
+* the fast path keeps every cloud in **world** coordinates, so one index serves every
+  origin frame that looks at the same scans. :class:`ScanCache` keeps per-scan world
+  clouds (an LRU keyed by the scan id and the files' stat), and :class:`RadiusIndex` is a
+  hashed uniform voxel grid (cell a hair larger than the radius) over the union of the
+  scans of one sequence, every point tagged with the scan it came from; a query counts
+  only the scans of the traversal at hand (``group_mask``). Neighbouring origin frames of
+  a sequence select mostly the same scans, so one index is built for a run of them.
+
+The count is exact: ``|p - q|^2 <= r^2`` computed in float64 in the order
+``dx*dx + dy*dy + dz*dz``, which is how ``scipy.spatial.cKDTree.query_ball_point``
+decides (points at exactly ``r`` count).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+
+import numpy as np
+from numba import njit
+
+from modest_bench.dataset import Dataset, Traversal
+from modest_bench.errors import ContractError, DataError
+
+__all__ = ["load_scan", "scan_to_world", "aggregate_traversal", "ScanCache", "RadiusIndex"]
+
+#: bits per axis of a packed cell key; a grid spans at most 2**21 - 3 cells an axis
+_BITS = 21
+_AXIS_CELLS = (1 << _BITS) - 3
+#: the cell is this much larger than the radius, so that float rounding of the cell
+#: coordinates can never put two points within ``r`` more than one cell apart
+_CELL_MARGIN = 1.0 + 1e-7
+_EMPTY = -1
+
+
+# ----------------------------------------------------------------------------- scans
+def load_scan(data: Dataset, frame_id: str, role: str = "frame") -> tuple[np.ndarray, np.ndarray]:
+    """Read and check one scan and its pose.
+
+    Parameters
+    ----------
+    data : Dataset
+    frame_id : str
+    role : str
+        How the frame is used, for error messages (e.g. ``"traversal s07 of frame 000123"``).
+
+    Returns
+    -------
+    xyz : ndarray of shape (N, 3), float32, metres, KITTI LiDAR frame
+    pose : ndarray of shape (4, 4), float64, LiDAR-to-world
+
+    Raises
+    ------
+    DataError
+        Missing or malformed scan or pose, an empty scan, or a point with a NaN/inf
+        coordinate; the message names the frame.
+    """
+    what = f"frame {frame_id}" if role == "frame" else f"frame {frame_id} ({role})"
+    try:
+        pose = data.pose(frame_id)
+    except ContractError as e:
+        raise DataError(f"{what}: {e}") from None
+    try:
+        pts = data.points(frame_id)
+    except ContractError as e:
+        raise DataError(f"{what}: {e}") from None
+    if len(pts) == 0:
+        raise DataError(f"{what}: empty scan (0 points)")
+    xyz = pts[:, :3]
+    finite = np.isfinite(xyz).all(axis=1)
+    if not finite.all():
+        bad = int(np.flatnonzero(~finite)[0])
+        raise DataError(f"{what}: point {bad} has NaN coordinates")
+    return np.ascontiguousarray(xyz), pose
+
+
+def scan_to_world(xyz: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(N, 3) LiDAR-frame points -> (N, 3) float64 world points through a 4x4 pose."""
+    xyz = np.asarray(xyz, np.float64)
+    return xyz @ pose[:3, :3].T + pose[:3, 3]
+
+
+def aggregate_traversal(data: Dataset, origin_id: str, traversal: Traversal,
+                        origin_pose: np.ndarray | None = None) -> np.ndarray:
+    """The reference aggregation: one traversal as a single cloud in the origin's frame.
+
+    Parameters
+    ----------
+    data : Dataset
+    origin_id : str
+        The frame whose LiDAR frame the cloud is expressed in.
+    traversal : Traversal
+        ``sequence`` and the ``frames`` (scan ids) that make it up.
+    origin_pose : ndarray of shape (4, 4), optional
+        The origin's LiDAR-to-world pose, if already read.
+
+    Returns
+    -------
+    ndarray of shape (sum of scan sizes, 3), float64, metres, origin LiDAR frame
+        The scans in the order listed, points in file order.
+    """
+    if origin_pose is None:
+        _, origin_pose = load_scan(data, origin_id)
+    world_to_origin = np.linalg.inv(origin_pose)
+    parts = []
+    for fid in traversal.frames:
+        xyz, pose = load_scan(data, fid, f"traversal {traversal.sequence} of frame {origin_id}")
+        # scan LiDAR -> world -> origin LiDAR, as one rigid transform
+        m = world_to_origin @ pose
+        parts.append(np.asarray(xyz, np.float64) @ m[:3, :3].T + m[:3, 3])
+    if not parts:
+        return np.zeros((0, 3))
+    return np.concatenate(parts)
+
+
+class ScanCache:
+    """LRU of per-scan world clouds, bounded by a total number of points.
+
+    The key is the scan id together with the size and modification time of its LiDAR
+    and pose files, so a rewritten scan is never served stale.
+
+    Parameters
+    ----------
+    max_points : int
+        Points kept over all cached scans (float64, 24 bytes a point).
+    """
+
+    def __init__(self, max_points: int = 4_000_000):
+        self.max_points = int(max_points)
+        self._items: OrderedDict = OrderedDict()
+        self._points = 0
+        self.hits = 0
+        self.misses = 0
+
+    @staticmethod
+    def _key(data: Dataset, frame_id: str):
+        stats = []
+        for kind, ext in (("velodyne", ".bin"), ("pose", ".txt")):
+            try:
+                st = os.stat(data.path(kind, frame_id, ext))
+                stats.append((st.st_size, st.st_mtime_ns))
+            except OSError:
+                stats.append(None)
+        return (str(data.root.resolve()), frame_id, tuple(stats))
+
+    def world(self, data: Dataset, frame_id: str, role: str = "frame") -> np.ndarray:
+        """(N, 3) float64 world points of a scan (checked as :func:`load_scan` does)."""
+        key = self._key(data, frame_id)
+        hit = self._items.get(key)
+        if hit is not None:
+            self._items.move_to_end(key)
+            self.hits += 1
+            return hit
+        self.misses += 1
+        xyz, pose = load_scan(data, frame_id, role)
+        world = scan_to_world(xyz, pose)
+        world.setflags(write=False)
+        self._items[key] = world
+        self._points += len(world)
+        while self._points > self.max_points and len(self._items) > 1:
+            _, old = self._items.popitem(last=False)
+            self._points -= len(old)
+        return world
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+# ----------------------------------------------------------------------------- kernels
+@njit(cache=True)
+def _cell_coords(x, y, z, origin, inv_cell):
+    return (np.int64(np.floor((x - origin[0]) * inv_cell)),
+            np.int64(np.floor((y - origin[1]) * inv_cell)),
+            np.int64(np.floor((z - origin[2]) * inv_cell)))
+
+
+@njit(cache=True)
+def _pack(ix, iy, iz):
+    return (ix << 42) | (iy << 21) | iz
+
+
+@njit(cache=True)
+def _slot(key, shift):
+    # Fibonacci hashing on the packed key; uint64 throughout so numba never mixes in floats
+    return np.int64((np.uint64(key) * np.uint64(11400714819323198485)) >> np.uint64(shift))
+
+
+@njit(cache=True)
+def _lookup(table_keys, table_cells, shift, key):
+    mask = table_keys.shape[0] - 1
+    s = _slot(key, shift)
+    while True:
+        k = table_keys[s]
+        if k == key:
+            return table_cells[s]
+        if k == _EMPTY:
+            return -1
+        s = (s + 1) & mask
+
+
+@njit(cache=True)
+def _build_grid(xyz, groups, origin, inv_cell):
+    """Bucket points by cell. Returns (table_keys, table_cells, shift, start, sxyz,
+    sgroup): open-addressing hash of cell key -> cell number, the CSR offsets of the
+    cells (ncells + 1,), and the points and their groups in cell order (stable within
+    a cell)."""
+    n = xyz.shape[0]
+    keys = np.empty(n, np.int64)
+    for i in range(n):
+        ix, iy, iz = _cell_coords(xyz[i, 0], xyz[i, 1], xyz[i, 2], origin, inv_cell)
+        keys[i] = _pack(ix, iy, iz)
+    bits = 10
+    while (1 << bits) < 2 * max(n // 4, 1):
+        bits += 1
+    table_keys = np.full(1 << bits, _EMPTY, np.int64)
+    table_cells = np.empty(1 << bits, np.int64)
+    cell_of = np.empty(n, np.int64)
+    ncells = 0
+    for i in range(n):
+        key = keys[i]
+        mask = table_keys.shape[0] - 1
+        s = _slot(key, 64 - bits)
+        while table_keys[s] != _EMPTY and table_keys[s] != key:
+            s = (s + 1) & mask
+        if table_keys[s] == key:
+            cell_of[i] = table_cells[s]
+            continue
+        table_keys[s] = key
+        table_cells[s] = ncells
+        cell_of[i] = ncells
+        ncells += 1
+        if 2 * ncells > table_keys.shape[0]:
+            # grow: rehash every cell into a table twice the size
+            bits += 1
+            new_keys = np.full(1 << bits, _EMPTY, np.int64)
+            new_cells = np.empty(1 << bits, np.int64)
+            nmask = new_keys.shape[0] - 1
+            for t in range(table_keys.shape[0]):
+                k = table_keys[t]
+                if k == _EMPTY:
+                    continue
+                u = _slot(k, 64 - bits)
+                while new_keys[u] != _EMPTY:
+                    u = (u + 1) & nmask
+                new_keys[u] = k
+                new_cells[u] = table_cells[t]
+            table_keys = new_keys
+            table_cells = new_cells
+    start = np.zeros(ncells + 1, np.int64)
+    for i in range(n):
+        start[cell_of[i] + 1] += 1
+    for c in range(ncells):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    sxyz = np.empty((n, 3), np.float64)
+    sgroup = np.empty(n, np.int64)
+    for i in range(n):
+        c = cell_of[i]
+        k = fill[c]
+        sxyz[k, 0] = xyz[i, 0]
+        sxyz[k, 1] = xyz[i, 1]
+        sxyz[k, 2] = xyz[i, 2]
+        sgroup[k] = groups[i]
+        fill[c] = k + 1
+    return table_keys, table_cells, 64 - bits, start, sxyz, sgroup
+
+
+@njit(cache=True)
+def _count_kernel(queries, origin, inv_cell, table_keys, table_cells, shift, start, sxyz,
+                  sgroup, group_mask, use_mask, r2, out):
+    lim = np.int64(1) << 21
+    for i in range(queries.shape[0]):
+        qx = queries[i, 0]
+        qy = queries[i, 1]
+        qz = queries[i, 2]
+        fx = np.floor((qx - origin[0]) * inv_cell)
+        fy = np.floor((qy - origin[1]) * inv_cell)
+        fz = np.floor((qz - origin[2]) * inv_cell)
+        # far outside the grid (also keeps the float -> int conversion defined)
+        if not (-2.0 <= fx <= lim + 1.0 and -2.0 <= fy <= lim + 1.0 and -2.0 <= fz <= lim + 1.0):
+            out[i] = 0
+            continue
+        cx = np.int64(fx)
+        cy = np.int64(fy)
+        cz = np.int64(fz)
+        cnt = 0
+        for ix in range(cx - 1, cx + 2):
+            if ix < 0 or ix >= lim:
+                continue
+            for iy in range(cy - 1, cy + 2):
+                if iy < 0 or iy >= lim:
+                    continue
+                for iz in range(cz - 1, cz + 2):
+                    if iz < 0 or iz >= lim:
+                        continue
+                    c = _lookup(table_keys, table_cells, shift, _pack(ix, iy, iz))
+                    if c < 0:
+                        continue
+                    for j in range(start[c], start[c + 1]):
+                        if use_mask and not group_mask[sgroup[j]]:
+                            continue
+                        # scipy's order: point minus query, summed x, y, z
+                        d = sxyz[j, 0] - qx
+                        s = d * d
+                        d = sxyz[j, 1] - qy
+                        s += d * d
+                        d = sxyz[j, 2] - qz
+                        s += d * d
+                        if s <= r2:
+                            cnt += 1
+        out[i] = cnt
+
+
+class RadiusIndex:
+    """Hashed uniform voxel grid for exact fixed-radius neighbour counts.
+
+    Parameters
+    ----------
+    points : ndarray of shape (N, 3), metres
+        Any common frame (world, for reuse across origin frames).
+    radius : float
+        The query radius r (metres); the cell is r a hair enlarged.
+    groups : ndarray of shape (N,) of int, optional
+        A tag per point (the scan it came from); :meth:`count` can restrict to a
+        subset of tags. Default: all 0.
+
+    Notes
+    -----
+    Building is O(N); a query visits the 27 cells around it and checks distances
+    exactly, so counts equal ``cKDTree(points).query_ball_point(q, r,
+    return_length=True)``.
+    """
+
+    def __init__(self, points: np.ndarray, radius: float, groups: np.ndarray | None = None):
+        pts = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3))
+        self.radius = float(radius)
+        if not (np.isfinite(self.radius) and self.radius > 0):
+            raise ValueError(f"radius must be a finite float > 0, got {radius!r}")
+        self.n = len(pts)
+        groups = np.zeros(self.n, np.int64) if groups is None else np.asarray(groups, np.int64)
+        if groups.shape != (self.n,):
+            raise ValueError(f"groups must have shape ({self.n},), got {groups.shape}")
+        self.n_groups = int(groups.max()) + 1 if self.n else 1
+        self._inv_cell = 1.0 / (self.radius * _CELL_MARGIN)
+        if self.n:
+            lo = pts.min(axis=0)
+            span = (pts.max(axis=0) - lo) * self._inv_cell
+            if np.any(span > _AXIS_CELLS - 3):
+                raise ValueError(f"cloud spans {np.max(span):.0f} cells an axis; the grid "
+                                 f"holds {_AXIS_CELLS - 3} (radius {self.radius} m)")
+            # one empty cell of margin below, so every neighbour cell of a point is >= 0
+            self._origin = lo - 1.0 / self._inv_cell
+        else:
+            self._origin = np.zeros(3)
+        (self._keys, self._cells, self._shift, self._start, self._sxyz,
+         self._sgroup) = _build_grid(pts, np.ascontiguousarray(groups), self._origin, self._inv_cell)
+
+    def count(self, queries: np.ndarray, group_mask: np.ndarray | None = None) -> np.ndarray:
+        """Points within ``radius`` of each query (distance <= r counts).
+
+        Parameters
+        ----------
+        queries : ndarray of shape (M, 3), same frame as the points
+        group_mask : ndarray of shape (n_groups,) of bool, optional
+            Count only points whose group is True. Default: every point.
+
+        Returns
+        -------
+        ndarray of shape (M,), int64
+        """
+        q = np.ascontiguousarray(np.asarray(queries, np.float64).reshape(-1, 3))
+        out = np.zeros(len(q), np.int64)
+        if not len(q) or not self.n:
+            return out
+        use_mask = group_mask is not None
+        if use_mask:
+            mask = np.zeros(max(self.n_groups, 1), np.bool_)
+            gm = np.asarray(group_mask, np.bool_).reshape(-1)
+            mask[:min(len(gm), len(mask))] = gm[:len(mask)]
+        else:
+            mask = np.ones(1, np.bool_)
+        _count_kernel(q, self._origin, self._inv_cell, self._keys, self._cells, self._shift,
+                      self._start, self._sxyz, self._sgroup, mask, use_mask,
+                      self.radius * self.radius, out)
+        return out
