@@ -2,13 +2,21 @@
 
 For each heading ``theta`` in 0, 0.1, ..., 89.9 degrees the BEV points are projected
 on ``e1 = (cos, sin)`` and ``e2 = (-sin, cos)``: ``C1 = X e1``, ``C2 = X e2``. Each axis
-has two candidate edges (its min and max); ``D1`` is the distance vector to the nearer
-edge *as a whole* (``c1_max - C1`` or ``C1 - c1_min``, whichever has the smaller
-2-norm), likewise ``D2``. The closeness score is
+has two candidate edges (its min and max), and ``D1_i`` is point ``i``'s distance to
+the nearer of them, ``min(c1_max - C1_i, C1_i - c1_min)``, likewise ``D2``. The
+closeness score is
 
     beta(theta) = sum_i 1 / max(min(D1_i, D2_i), d0),   d0 = 0.01 m,
 
-which rewards points lying on one of the two visible sides. The heading with the
+which rewards points lying on one of the rectangle's sides.
+
+Edge choice: Zhang's Algorithm 4 picks the nearer edge per *axis* (the whole vector
+``c1_max - C1`` or ``C1 - c1_min`` with the smaller 2-norm); the MODEST authors' code
+picks it per *point*, as above, which is the default here (``edge_choice="point"``).
+On a real KITTI car seen from behind at 13 m (realdata 000003) the per-axis rule
+tilts the box by 18 deg, the per-point rule is within 3 deg of the label: the per-axis
+rule assumes only two sides are visible, while the rounded rear and the inset cabin
+put points near all four edges. ``edge_choice="axis"`` keeps the paper's rule. The heading with the
 highest score (the first one on ties) gives the rectangle ``[c1_min, c1_max] x
 [c2_min, c2_max]`` in the rotated frame. The box height spans from the ground plane
 below the box centre (MODEST extends every seed down to the road) to the highest
@@ -29,6 +37,7 @@ from modest_bench.errors import check_param
 
 D0 = 0.01
 ANGLE_STEP_DEG = 0.1
+EDGE_CHOICES = ("point", "axis")
 
 
 def heading_grid(step_deg: float = ANGLE_STEP_DEG):
@@ -43,7 +52,7 @@ def _seq_sum(v):
     return np.cumsum(v)[-1]
 
 
-def closeness_scores_reference(xy, cos_t, sin_t, d0: float = D0) -> np.ndarray:
+def closeness_scores_reference(xy, cos_t, sin_t, d0: float = D0, edge_choice: str = "point") -> np.ndarray:
     """Closeness score of every heading, NumPy, one heading at a time.
 
     Parameters
@@ -51,6 +60,7 @@ def closeness_scores_reference(xy, cos_t, sin_t, d0: float = D0) -> np.ndarray:
     xy : ndarray of shape (M, 2), BEV points, metres
     cos_t, sin_t : ndarray of shape (T,), the headings
     d0 : float, metres
+    edge_choice : {"point", "axis"}, see the module docstring
 
     Returns
     -------
@@ -63,9 +73,12 @@ def closeness_scores_reference(xy, cos_t, sin_t, d0: float = D0) -> np.ndarray:
         c1 = x * c + y * s
         c2 = y * c - x * s
         d1_max, d1_min = c1.max() - c1, c1 - c1.min()
-        d1 = d1_max if _seq_sum(d1_max * d1_max) < _seq_sum(d1_min * d1_min) else d1_min
         d2_max, d2_min = c2.max() - c2, c2 - c2.min()
-        d2 = d2_max if _seq_sum(d2_max * d2_max) < _seq_sum(d2_min * d2_min) else d2_min
+        if edge_choice == "point":
+            d1, d2 = np.minimum(d1_max, d1_min), np.minimum(d2_max, d2_min)
+        else:
+            d1 = d1_max if _seq_sum(d1_max * d1_max) < _seq_sum(d1_min * d1_min) else d1_min
+            d2 = d2_max if _seq_sum(d2_max * d2_max) < _seq_sum(d2_min * d2_min) else d2_min
         scores[t] = _seq_sum(1.0 / np.maximum(np.minimum(d1, d2), d0))
     return scores
 
@@ -87,7 +100,8 @@ def _rectangle(xy, z, theta, c, s, ground):
     return np.array([cx, cy, (top + bottom) * 0.5, length, width, top - bottom, yaw])
 
 
-def fit_box_reference(points, plane, d0: float = D0, step_deg: float = ANGLE_STEP_DEG) -> np.ndarray:
+def fit_box_reference(points, plane, d0: float = D0, step_deg: float = ANGLE_STEP_DEG,
+                      edge_choice: str = "point") -> np.ndarray:
     """One cluster's box, pure NumPy.
 
     Parameters
@@ -101,14 +115,14 @@ def fit_box_reference(points, plane, d0: float = D0, step_deg: float = ANGLE_STE
     """
     pts = np.asarray(points, np.float64)
     theta, cos_t, sin_t = heading_grid(step_deg)
-    scores = closeness_scores_reference(pts[:, :2], cos_t, sin_t, d0)
+    scores = closeness_scores_reference(pts[:, :2], cos_t, sin_t, d0, edge_choice)
     t = int(np.argmax(scores))
     return _rectangle(pts[:, :2], pts[:, 2], theta[t], cos_t[t], sin_t[t],
                       np.asarray(plane, np.float64))
 
 
 @njit(cache=True)
-def _fit_boxes_numba(pts, order, offsets, theta, cos_t, sin_t, d0, ground):
+def _fit_boxes_numba(pts, order, offsets, theta, cos_t, sin_t, d0, ground, per_point):
     n_boxes = offsets.shape[0] - 1
     out = np.empty((n_boxes, 7))
     a, b, cc, d = ground[0], ground[1], ground[2], ground[3]
@@ -137,7 +151,7 @@ def _fit_boxes_numba(pts, order, offsets, theta, cos_t, sin_t, d0, ground):
                 lo2 = min(lo2, c2[i])
                 hi2 = max(hi2, c2[i])
             s1max, s1min, s2max, s2min = 0.0, 0.0, 0.0, 0.0
-            for i in range(m):
+            for i in range(m if not per_point else 0):
                 u = hi1 - c1[i]
                 s1max += u * u
                 u = c1[i] - lo1
@@ -150,8 +164,12 @@ def _fit_boxes_numba(pts, order, offsets, theta, cos_t, sin_t, d0, ground):
             use2max = s2max < s2min
             score = 0.0
             for i in range(m):
-                e1 = hi1 - c1[i] if use1max else c1[i] - lo1
-                e2 = hi2 - c2[i] if use2max else c2[i] - lo2
+                if per_point:
+                    e1 = min(hi1 - c1[i], c1[i] - lo1)
+                    e2 = min(hi2 - c2[i], c2[i] - lo2)
+                else:
+                    e1 = hi1 - c1[i] if use1max else c1[i] - lo1
+                    e2 = hi2 - c2[i] if use2max else c2[i] - lo2
                 score += 1.0 / max(min(e1, e2), d0)
             if score > best:
                 best = score
@@ -187,7 +205,7 @@ def _fit_boxes_numba(pts, order, offsets, theta, cos_t, sin_t, d0, ground):
 
 
 def fit_boxes(points, members, plane, d0: float = D0, step_deg: float = ANGLE_STEP_DEG,
-              fast: bool = True) -> np.ndarray:
+              edge_choice: str = "point", fast: bool = True) -> np.ndarray:
     """Boxes of several clusters of one frame.
 
     Parameters
@@ -199,6 +217,8 @@ def fit_boxes(points, members, plane, d0: float = D0, step_deg: float = ANGLE_ST
         Closeness floor, metres (0.01).
     step_deg : float
         Heading step, degrees (0.1).
+    edge_choice : {"point", "axis"}
+        Nearer edge per point (MODEST's code, default) or per axis (Zhang's Algorithm 4).
     fast : bool
         numba (True) or a Python loop over clusters of :func:`fit_box_reference`.
 
@@ -208,15 +228,19 @@ def fit_boxes(points, members, plane, d0: float = D0, step_deg: float = ANGLE_ST
     """
     check_param("d0", d0, d0 > 0, "a float in (0, inf)", "fit_boxes")
     check_param("step_deg", step_deg, 0 < step_deg <= 90, "a float in (0, 90]", "fit_boxes")
+    check_param("edge_choice", edge_choice, edge_choice in EDGE_CHOICES, f"one of {EDGE_CHOICES}",
+                "fit_boxes")
     pts = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
     plane = np.asarray(plane, np.float64)
     if any(len(m) == 0 for m in members):
         raise ValueError("fit_boxes: every cluster needs at least one point")
     if not fast:
-        return np.array([fit_box_reference(pts[m], plane, d0, step_deg) for m in members]).reshape(-1, 7)
+        return np.array([fit_box_reference(pts[m], plane, d0, step_deg, edge_choice)
+                         for m in members]).reshape(-1, 7)
     if not members:
         return np.zeros((0, 7))
     order = np.concatenate([np.asarray(m, np.int64) for m in members])
     offsets = np.concatenate([[0], np.cumsum([len(m) for m in members])]).astype(np.int64)
     theta, cos_t, sin_t = heading_grid(step_deg)
-    return _fit_boxes_numba(pts, order, offsets, theta, cos_t, sin_t, float(d0), plane)
+    return _fit_boxes_numba(pts, order, offsets, theta, cos_t, sin_t, float(d0), plane,
+                            edge_choice == "point")

@@ -45,20 +45,26 @@ def same_box(a, b):
 def test_perfect_rectangle_recovers_its_box(yaw_deg):
     yaw = np.deg2rad(yaw_deg)
     pts = rectangle_edges(12.0, -3.0, 4.6, 1.9, yaw)
-    for fast in (True, False):
-        box = box_fit.fit_boxes(pts, [np.arange(len(pts))], FLAT, fast=fast)[0]
+    for fast, edge in ((True, "point"), (False, "point"), (True, "axis"), (False, "axis")):
+        # d0 = 1e-6: with the default 1 cm floor, headings a few tenths of a degree off
+        # also put every point within 1 cm of an edge and tie with the true one
+        box = box_fit.fit_boxes(pts, [np.arange(len(pts))], FLAT, d0=1e-6, fast=fast, edge_choice=edge)[0]
         expect = np.array([12.0, -3.0, (-1.7 + pts[:, 2].max()) / 2, 4.6, 1.9,
                            pts[:, 2].max() + 1.7, yaw])
         assert same_box(box, expect), f"yaw={yaw_deg} fast={fast}: {box} vs {expect}"
         assert 0 <= box[6] < np.pi
+        box = box_fit.fit_boxes(pts, [np.arange(len(pts))], FLAT, fast=fast, edge_choice=edge)[0]
+        iou = bev_iou(box[None, [0, 1, 3, 4, 6]], expect[None, [0, 1, 3, 4, 6]])[0, 0]
+        assert iou > 0.98, f"yaw={yaw_deg} fast={fast} {edge}, d0 = 1 cm: IoU {iou}"
 
 
 @pytest.mark.parametrize("yaw_deg", [7.1, 33.3, 58.9, 120.4])
-def test_l_shape_two_visible_sides(yaw_deg):
+@pytest.mark.parametrize("edge_choice", ["point", "axis"])
+def test_l_shape_two_visible_sides(yaw_deg, edge_choice):
     """The sensor sees only two sides (an L): the corner and both edges are still right."""
     yaw = np.deg2rad(yaw_deg)
     pts = rectangle_edges(20.0, 5.0, 4.5, 2.0, yaw, per_side=60, sides=(0, 1), noise=0.01, seed=1)
-    box = box_fit.fit_boxes(pts, [np.arange(len(pts))], FLAT)[0]
+    box = box_fit.fit_boxes(pts, [np.arange(len(pts))], FLAT, edge_choice=edge_choice)[0]
     d = (box[6] - yaw + np.pi / 2) % np.pi - np.pi / 2
     assert abs(np.degrees(d)) < 1.5, f"yaw {yaw_deg}: fitted {np.degrees(box[6])}"
     b5 = np.array([[20.0, 5.0, 4.5, 2.0, yaw]])
@@ -86,13 +92,14 @@ def random_clusters(seed, n_clusters=12):
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_fast_equals_reference(seed):
+@pytest.mark.parametrize("edge_choice", ["point", "axis"])
+def test_fast_equals_reference(seed, edge_choice):
     pts, members = random_clusters(seed)
     plane = np.array([0.01, -0.02, 1.0, 1.8])
     plane /= np.linalg.norm(plane[:3])
-    fast = box_fit.fit_boxes(pts, members, plane)
-    ref = box_fit.fit_boxes(pts, members, plane, fast=False)
-    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-5, err_msg=f"seed {seed}")
+    fast = box_fit.fit_boxes(pts, members, plane, edge_choice=edge_choice)
+    ref = box_fit.fit_boxes(pts, members, plane, edge_choice=edge_choice, fast=False)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-5, err_msg=f"seed {seed} {edge_choice}")
     assert np.all(fast[:, 3] >= fast[:, 4]), f"seed {seed}: l < w"
     # box bottoms reach the ground below the centre (or the lowest point, if lower)
     bottom = fast[:, 2] - fast[:, 5] / 2
@@ -140,9 +147,9 @@ def test_real_kitti_objects(realdata):
             continue
         plane = ground.fit_ground_plane(pts, z_max=-1.3, seed=0)
         gt = labels_to_lidar(labels, calib)
-        grown = gt.copy()
-        grown[:, 3:5] += 0.4  # a margin around the label, with whatever clutter is there
-        inside = points_in_boxes(pts, grown)
+        # points inside the label (a few centimetres more and stray points beside the car
+        # can tilt the closeness optimum: seeds are noisy, self-training fixes them)
+        inside = points_in_boxes(pts, gt)
         for j in range(len(gt)):
             sel = pts[inside[:, j] & ground.remove_ground(pts, plane)]
             if len(sel) < MIN_POINTS:
@@ -155,8 +162,11 @@ def test_real_kitti_objects(realdata):
             ref = box_fit.fit_boxes(sel, [biggest], plane, fast=False)[0]
             np.testing.assert_allclose(box, ref, atol=1e-5, err_msg=f"frame {frame} car {j}")
             iou = bev_iou(box[None, [0, 1, 3, 4, 6]], gt[j:j + 1, [0, 1, 3, 4, 6]])[0, 0]
-            need = 0.6 if labels.type[j] == "Car" else 0.3
+            need = 0.8 if labels.type[j] == "Car" else 0.3
             assert iou > need, f"frame {frame} car {j}: BEV IoU {iou:.2f}, box {box}, label {gt[j]}"
+            if labels.type[j] == "Car":
+                d = (box[6] - gt[j, 6] + np.pi / 2) % np.pi - np.pi / 2
+                assert abs(np.degrees(d)) < 5, f"frame {frame} car {j}: heading off by {np.degrees(d):.1f} deg"
             assert abs(box[5] - gt[j, 5]) < 0.5, f"frame {frame} car {j}: height {box[5]} vs {gt[j, 5]}"
             checked += 1
     assert checked >= 2
