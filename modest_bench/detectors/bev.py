@@ -1,0 +1,328 @@
+"""``bev``: the built-in single-class detector, small enough to train on a CPU in minutes.
+
+Points -> BEV grid (height-slice counts, column count, top height) -> strided CNN with
+one upsampling stage -> CenterPoint head (Gaussian heatmap with focal loss, sub-cell
+offset, z, log size, sin/cos yaw) -> max-pool peaks -> rotated BEV NMS -> scores in
+[0, 1]. Seeded and deterministic on CPU: same data, labels, options and seed give the
+same checkpoint and the same predictions (for the same thread count).
+
+torch is imported only here (``pip install 'modest-bench[detector]'``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from ..dataset import Dataset
+from ..errors import ConfigError, ContractError, DataError, check_param
+from ..geometry import in_camera_fov, labels_to_lidar, lidar_to_labels
+from ..io_utils import atomic_path, write_json
+from ..kitti import read_labels
+from .base import rotated_nms, write_prediction_dir
+from .bev_data import Grid, aug_matrix, augment, bev_features, decode, fov_mask, make_targets
+
+CHECKPOINT_FORMAT = "modest-bench-bev"
+CHECKPOINT_VERSION = 1
+OWNER = "the bev detector"
+
+
+def _import_torch():
+    try:
+        import torch
+    except ImportError:
+        raise ConfigError("the 'bev' detector needs PyTorch: pip install 'modest-bench[detector]'") from None
+    return torch
+
+
+@contextmanager
+def _torch_state(torch, threads: int):
+    """Fixed thread count and deterministic kernels for the duration; restored after."""
+    old_threads = torch.get_num_threads()
+    old_det = torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old_threads)
+        torch.use_deterministic_algorithms(old_det)
+
+
+def _pair(name, value):
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"The '{name}' parameter of {OWNER} must be a pair of numbers. "
+                          f"Got {value!r} instead.") from None
+    return (lo, hi)
+
+
+class BEVDetector:
+    """The built-in detector. All options are keyword arguments (``-o key=value`` on the CLI).
+
+    Parameters
+    ----------
+    epochs : int
+        Passes over the training frames.
+    batch_size : int
+    lr : float
+        Peak learning rate of the one-cycle schedule (AdamW).
+    weight_decay : float
+    cell : float
+        BEV cell size, metres.
+    stride : int
+        Input cells per head cell (the head predicts at ``cell * stride``).
+    x_range, y_range, z_range : pair of float
+        Grid extent in the LiDAR frame, metres.
+    z_slices : int
+        Height slices of the point-count channels.
+    widths : triple of int
+        Channel widths of the CNN stages.
+    threads : int
+        torch CPU threads (fixed, for determinism).
+    augment : bool
+        Random flip about x, global rotation (``rot_range`` rad) and scaling (``scale_range``).
+    score_threshold, nms_iou, max_objects :
+        Decoding: minimum peak score, rotated BEV NMS IoU, peaks kept per frame.
+    fov_filter : bool
+        Keep only boxes whose centre projects into the front image (where labels exist),
+        and ignore the loss outside that view.
+    min_radius : int
+        Smallest heatmap Gaussian radius, head cells.
+    progress : bool
+        Show tqdm bars.
+    """
+
+    name = "bev"
+
+    def __init__(self, epochs: int = 14, batch_size: int = 4, lr: float = 3e-3, weight_decay: float = 1e-4,
+                 cell: float = 0.5, stride: int = 2, x_range=(0.0, 80.0), y_range=(-40.0, 40.0),
+                 z_range=(-3.0, 1.0), z_slices: int = 4, widths=(24, 32, 64), threads: int = 2,
+                 augment: bool = True, rot_range: float = math.pi / 12, scale_range=(0.95, 1.05),
+                 score_threshold: float = 0.05, nms_iou: float = 0.1, max_objects: int = 100,
+                 fov_filter: bool = True, min_radius: int = 1, progress: bool = True):
+        check_param("epochs", epochs, isinstance(epochs, int) and epochs >= 1, "an int >= 1", OWNER)
+        check_param("batch_size", batch_size, isinstance(batch_size, int) and batch_size >= 1, "an int >= 1", OWNER)
+        check_param("lr", lr, isinstance(lr, (int, float)) and lr > 0, "a float in (0, inf)", OWNER)
+        check_param("weight_decay", weight_decay, isinstance(weight_decay, (int, float)) and weight_decay >= 0,
+                    "a float in [0, inf)", OWNER)
+        check_param("threads", threads, isinstance(threads, int) and threads >= 1, "an int >= 1", OWNER)
+        check_param("score_threshold", score_threshold,
+                    isinstance(score_threshold, (int, float)) and 0 <= score_threshold < 1, "a float in [0, 1)", OWNER)
+        check_param("nms_iou", nms_iou, isinstance(nms_iou, (int, float)) and 0 < nms_iou <= 1, "a float in (0, 1]", OWNER)
+        check_param("max_objects", max_objects, isinstance(max_objects, int) and max_objects >= 1, "an int >= 1", OWNER)
+        check_param("min_radius", min_radius, isinstance(min_radius, int) and min_radius >= 0, "an int >= 0", OWNER)
+        check_param("rot_range", rot_range, isinstance(rot_range, (int, float)) and 0 <= rot_range <= math.pi,
+                    "a float in [0, pi]", OWNER)
+        try:
+            widths = tuple(int(w) for w in widths)
+        except (TypeError, ValueError):
+            widths = ()
+        check_param("widths", widths, len(widths) == 3 and min(widths) >= 1, "three ints >= 1", OWNER)
+        scale_range = _pair("scale_range", scale_range)
+        check_param("scale_range", scale_range, 0 < scale_range[0] <= scale_range[1], "a pair 0 < lo <= hi", OWNER)
+        self.grid = Grid(x_range=_pair("x_range", x_range), y_range=_pair("y_range", y_range),
+                         z_range=_pair("z_range", z_range), cell=float(cell), stride=int(stride),
+                         z_slices=int(z_slices))
+        self.epochs, self.batch_size, self.lr, self.weight_decay = epochs, batch_size, float(lr), float(weight_decay)
+        self.widths, self.threads = widths, threads
+        self.augment, self.rot_range, self.scale_range = bool(augment), float(rot_range), scale_range
+        self.score_threshold, self.nms_iou, self.max_objects = float(score_threshold), float(nms_iou), max_objects
+        self.fov_filter, self.min_radius, self.progress = bool(fov_filter), min_radius, bool(progress)
+
+    def config(self) -> dict:
+        """Every option that changes a checkpoint or a prediction (not ``progress``)."""
+        return {"epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr,
+                "weight_decay": self.weight_decay, "grid": self.grid.to_dict(), "widths": list(self.widths),
+                "threads": self.threads, "augment": self.augment, "rot_range": self.rot_range,
+                "scale_range": list(self.scale_range), "score_threshold": self.score_threshold,
+                "nms_iou": self.nms_iou, "max_objects": self.max_objects, "fov_filter": self.fov_filter,
+                "min_radius": self.min_radius}
+
+    # ------------------------------------------------------------------ data
+    def _load_frame(self, ds: Dataset, fid: str, labels_dir: Path | None):
+        pts = ds.points(fid)
+        if len(pts) and not np.all(np.isfinite(pts[:, :3])):
+            raise DataError(f"frame {fid}: LiDAR points have non-finite coordinates")
+        g = self.grid
+        # a margin so rotated/scaled scans still fill the grid's corners
+        m = 0.15 * max(g.x_range[1] - g.x_range[0], g.y_range[1] - g.y_range[0])
+        keep = ((pts[:, 0] >= g.x_range[0] - m) & (pts[:, 0] < g.x_range[1] + m)
+                & (pts[:, 1] >= g.y_range[0] - m) & (pts[:, 1] < g.y_range[1] + m))
+        calib = ds.calib(fid)
+        try:
+            image_size = ds.image_size(fid)
+        except ContractError:
+            image_size = None
+        boxes = None
+        if labels_dir is not None:
+            labels = read_labels(labels_dir / f"{fid}.txt")
+            labels = labels.subset(labels.type != "DontCare")
+            boxes = labels_to_lidar(labels, calib)
+        return {"id": fid, "points": np.ascontiguousarray(pts[keep, :3]), "boxes": boxes,
+                "calib": calib, "image_size": image_size}
+
+    def _sample(self, fr: dict, rng: np.random.Generator | None):
+        g = self.grid
+        pts, boxes, mat, scale = fr["points"], fr["boxes"], None, 1.0
+        if rng is not None:
+            flip = bool(rng.random() < 0.5)
+            angle = float(rng.uniform(-self.rot_range, self.rot_range))
+            scale = float(rng.uniform(*self.scale_range))
+            pts, boxes = augment(pts, boxes, flip, angle, scale)
+            mat = aug_matrix(flip, angle, scale)
+        feats = bev_features(pts, g)
+        heat, reg, mask = make_targets(boxes, g, self.min_radius)
+        if self.fov_filter:
+            weight = fov_mask(g, fr["calib"], fr["image_size"], mat, scale)
+            # a labelled centre always counts, even at the margin of the view
+            weight = np.maximum(weight, mask)
+        else:
+            weight = np.ones_like(mask)
+        return feats, heat, reg, mask, weight
+
+    # ------------------------------------------------------------------ train
+    def train(self, data, split: str, labels_dir, workdir, seed: int = 0, init_checkpoint=None) -> Path:
+        """Fit on ``split`` of ``data`` with the labels in ``labels_dir``.
+
+        Returns the checkpoint ``workdir/bev.pt`` (written atomically) and writes
+        ``workdir/train_log.json`` (mean loss per epoch).
+        """
+        torch = _import_torch()
+        from .bev_model import BEVNet, focal_loss, reg_loss
+
+        ds = Dataset(data)
+        labels_dir = Path(labels_dir)
+        if not labels_dir.is_dir():
+            raise ContractError("label folder is missing", labels_dir)
+        frames = ds.split(split)
+        if not frames:
+            raise DataError(f"split '{split}' of {ds.root} has no frames to train on")
+        workdir = Path(workdir)
+        workdir.mkdir(parents=True, exist_ok=True)
+        samples = [self._load_frame(ds, fid, labels_dir)
+                   for fid in tqdm(frames, desc="bev: load", unit="frame", leave=False, disable=not self.progress)]
+        n_boxes = sum(len(s["boxes"]) for s in samples)
+        rng = np.random.default_rng(seed)
+        steps_per_epoch = math.ceil(len(samples) / self.batch_size)
+        log = []
+        with _torch_state(torch, self.threads):
+            torch.manual_seed(seed)
+            model = BEVNet(self.grid.channels, self.widths, self.grid.stride)
+            if init_checkpoint is not None:
+                ck = _load_checkpoint(torch, init_checkpoint)
+                if ck["grid"] != self.grid.to_dict() or ck["widths"] != list(self.widths):
+                    raise ConfigError(f"warm start from {init_checkpoint}: its grid/widths differ from this "
+                                      "detector's options")
+                model.load_state_dict(ck["state_dict"])
+            opt = torch.optim.AdamW(model.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+            sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=self.lr, total_steps=self.epochs * steps_per_epoch,
+                                                        pct_start=0.3, div_factor=10.0, final_div_factor=100.0)
+            model.train()
+            bar = tqdm(total=self.epochs * len(samples), desc="bev: train", unit="frame", leave=False,
+                       disable=not self.progress)
+            for epoch in range(self.epochs):
+                order = rng.permutation(len(samples))
+                total, count = 0.0, 0
+                for k in range(0, len(order), self.batch_size):
+                    batch = [self._sample(samples[i], rng if self.augment else None)
+                             for i in order[k:k + self.batch_size]]
+                    feats, heat, reg, mask, weight = (torch.from_numpy(np.stack(a)) for a in zip(*batch))
+                    heat_logits, reg_pred = model(feats)
+                    loss = focal_loss(heat_logits, heat, weight.unsqueeze(1)) + reg_loss(reg_pred, reg, mask)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+                    opt.step()
+                    sched.step()
+                    total += float(loss.detach()) * len(batch)
+                    count += len(batch)
+                    bar.update(len(batch))
+                    bar.set_postfix(epoch=epoch + 1, loss=f"{total / count:.3f}")
+                log.append(total / max(count, 1))
+            bar.close()
+            state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        if not all(math.isfinite(v) for v in log):
+            from ..errors import WorkError
+            raise WorkError(f"bev training diverged (loss {log}); lower --lr")
+        ckpt = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "grid": self.grid.to_dict(),
+                "widths": list(self.widths), "state_dict": state,
+                "train": {"seed": int(seed), "frames": len(samples), "boxes": int(n_boxes),
+                          "split": split, "config": json.dumps(self.config(), sort_keys=True)}}
+        path = workdir / "bev.pt"
+        with atomic_path(path, suffix=".pt") as tmp:
+            torch.save(ckpt, tmp)
+        write_json(workdir / "train_log.json", {"seed": int(seed), "frames": len(samples), "boxes": int(n_boxes),
+                                                 "epoch_loss": log})
+        return path
+
+    # ------------------------------------------------------------------ predict
+    def predict(self, data, split: str, checkpoint, out_dir) -> Path:
+        """Write ``out_dir/ID.txt`` for every frame of ``split`` (atomically, all or nothing)."""
+        torch = _import_torch()
+        from .bev_model import BEVNet, peaks
+
+        ck = _load_checkpoint(torch, checkpoint)
+        grid = Grid.from_dict(ck["grid"])
+        ds = Dataset(data)
+        frames = ds.split(split)
+        preds = {}
+        with _torch_state(torch, self.threads):
+            model = BEVNet(grid.channels, tuple(ck["widths"]), grid.stride)
+            try:
+                model.load_state_dict(ck["state_dict"])
+            except RuntimeError as e:
+                raise ContractError(f"checkpoint does not fit the bev network: {e}", checkpoint) from None
+            model.eval()
+            det = _with_grid(self, grid)
+            with torch.no_grad():
+                for k in tqdm(range(0, len(frames), self.batch_size), desc="bev: predict", unit="batch",
+                              leave=False, disable=not self.progress):
+                    batch = [det._load_frame(ds, fid, None) for fid in frames[k:k + self.batch_size]]
+                    feats = torch.from_numpy(np.stack([bev_features(fr["points"], grid) for fr in batch]))
+                    heat_logits, reg = model(feats)
+                    heat = torch.sigmoid(heat_logits)
+                    pk = peaks(heat)
+                    for b, fr in enumerate(batch):
+                        preds[fr["id"]] = det._frame_labels(fr, heat[b, 0].numpy(), reg[b].numpy(), pk[b, 0].numpy())
+        return write_prediction_dir(out_dir, preds, frames)
+
+    def _frame_labels(self, fr, heat, reg, pk):
+        boxes, scores = decode(heat, reg, pk, self.grid, self.score_threshold, self.max_objects)
+        if self.fov_filter and fr["image_size"] is not None and len(boxes):
+            keep = in_camera_fov(boxes, fr["calib"], fr["image_size"])
+            boxes, scores = boxes[keep], scores[keep]
+        if len(boxes):
+            keep = rotated_nms(boxes[:, [0, 1, 3, 4, 6]], scores, self.nms_iou)
+            boxes, scores = boxes[keep], scores[keep]
+        return lidar_to_labels(boxes, fr["calib"], score=np.clip(scores, 0.0, 1.0), image_size=fr["image_size"])
+
+
+def _with_grid(det: BEVDetector, grid: Grid) -> BEVDetector:
+    """A shallow copy of ``det`` using the checkpoint's grid (decoding must match training)."""
+    out = object.__new__(BEVDetector)
+    out.__dict__.update(det.__dict__)
+    out.grid = grid
+    return out
+
+
+def _load_checkpoint(torch, path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ContractError("checkpoint is missing", path)
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # not a torch file, truncated, or holding code
+        raise ContractError(f"not a bev checkpoint ({type(e).__name__})", path) from None
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+        raise ContractError(f"not a bev checkpoint (format {ck.get('format') if isinstance(ck, dict) else None!r})",
+                            path)
+    if ck.get("version") != CHECKPOINT_VERSION:
+        raise ContractError(f"bev checkpoint version {ck.get('version')!r}, expected {CHECKPOINT_VERSION}", path)
+    return ck

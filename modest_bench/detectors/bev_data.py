@@ -1,0 +1,253 @@
+"""NumPy side of the ``bev`` detector: the bird's-eye-view grid, point features,
+CenterPoint-style training targets, augmentation and box decoding. No torch here, so it
+is testable (and importable) without the ``detector`` extra.
+
+Frames are KITTI LiDAR (x forward, y left, z up, metres). Grid cell (i, j) covers
+``x in [x0 + i*cell, x0 + (i+1)*cell)`` and ``y in [y0 + j*cell, ...)``; arrays are laid
+out ``(channels, nx, ny)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ..errors import check_param
+from ..kitti import Calib
+
+#: regression channels of the head, in order
+REG_NAMES = ("dx", "dy", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw")
+
+
+@dataclass(frozen=True)
+class Grid:
+    """The BEV raster. Ranges in metres (LiDAR frame); ``stride`` = input cells per head cell."""
+
+    x_range: tuple = (0.0, 80.0)
+    y_range: tuple = (-40.0, 40.0)
+    z_range: tuple = (-3.0, 1.0)
+    cell: float = 0.5
+    stride: int = 2
+    z_slices: int = 4
+
+    def __post_init__(self):
+        owner = "the bev detector"
+        for name in ("x_range", "y_range", "z_range"):
+            r = getattr(self, name)
+            check_param(name, r, len(r) == 2 and float(r[1]) > float(r[0]), "a pair (lo, hi) with lo < hi", owner)
+        check_param("cell", self.cell, self.cell > 0, "a float in (0, inf)", owner)
+        check_param("stride", self.stride, int(self.stride) in (1, 2, 4, 8), "one of 1, 2, 4, 8", owner)
+        check_param("z_slices", self.z_slices, int(self.z_slices) >= 1, "an int >= 1", owner)
+        check_param("x_range", self.x_range, (self.nx % (4 * self.stride)) == 0,
+                    f"a span that is a multiple of 4*stride*cell = {4 * self.stride * self.cell} m", owner)
+        check_param("y_range", self.y_range, (self.ny % (4 * self.stride)) == 0,
+                    f"a span that is a multiple of 4*stride*cell = {4 * self.stride * self.cell} m", owner)
+
+    @property
+    def nx(self) -> int:
+        return int(round((self.x_range[1] - self.x_range[0]) / self.cell))
+
+    @property
+    def ny(self) -> int:
+        return int(round((self.y_range[1] - self.y_range[0]) / self.cell))
+
+    @property
+    def out_cell(self) -> float:
+        return self.cell * self.stride
+
+    @property
+    def out_shape(self) -> tuple:
+        return self.nx // self.stride, self.ny // self.stride
+
+    @property
+    def channels(self) -> int:
+        return self.z_slices + 2
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        for k in ("x_range", "y_range", "z_range"):
+            d[k] = [float(v) for v in d[k]]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Grid":
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+    def out_cell_centres(self) -> np.ndarray:
+        """(hx*hy, 2) x, y of every head cell centre, row-major (i over x)."""
+        hx, hy = self.out_shape
+        xs = self.x_range[0] + (np.arange(hx) + 0.5) * self.out_cell
+        ys = self.y_range[0] + (np.arange(hy) + 0.5) * self.out_cell
+        gx, gy = np.meshgrid(xs, ys, indexing="ij")
+        return np.column_stack([gx.ravel(), gy.ravel()])
+
+
+def bev_features(points: np.ndarray, grid: Grid) -> np.ndarray:
+    """Rasterise a scan.
+
+    Parameters
+    ----------
+    points : ndarray of shape (N, >=3), metres, KITTI LiDAR frame
+
+    Returns
+    -------
+    ndarray of shape (z_slices + 2, nx, ny), float32
+        per height slice ``log1p(count)``; ``log1p`` of the column's total count; the
+        column's highest point, scaled to [0, 1] over ``z_range`` (0 where empty).
+    """
+    pts = np.asarray(points)[:, :3].astype(np.float64, copy=False)
+    nx, ny = grid.nx, grid.ny
+    (x0, x1), (y0, y1), (z0, z1) = grid.x_range, grid.y_range, grid.z_range
+    keep = ((pts[:, 0] >= x0) & (pts[:, 0] < x1) & (pts[:, 1] >= y0) & (pts[:, 1] < y1)
+            & (pts[:, 2] >= z0) & (pts[:, 2] < z1))
+    pts = pts[keep]
+    ix = np.clip(((pts[:, 0] - x0) / grid.cell).astype(np.int64), 0, nx - 1)
+    iy = np.clip(((pts[:, 1] - y0) / grid.cell).astype(np.int64), 0, ny - 1)
+    zn = (pts[:, 2] - z0) / (z1 - z0)
+    iz = np.clip((zn * grid.z_slices).astype(np.int64), 0, grid.z_slices - 1)
+    cell = ix * ny + iy
+    out = np.zeros((grid.channels, nx * ny), np.float32)
+    counts = np.bincount(iz * (nx * ny) + cell, minlength=grid.z_slices * nx * ny)
+    out[:grid.z_slices] = np.log1p(counts.reshape(grid.z_slices, nx * ny))
+    out[grid.z_slices] = np.log1p(np.bincount(cell, minlength=nx * ny))
+    top = np.zeros(nx * ny)
+    # +1e-3 so a column whose top point sits exactly at z0 still differs from "empty"
+    np.maximum.at(top, cell, zn + 1e-3)
+    out[grid.z_slices + 1] = np.minimum(top, 1.0)
+    return out.reshape(grid.channels, nx, ny)
+
+
+def gaussian_radius(length: float, width: float, min_overlap: float = 0.1) -> float:
+    """Largest centre error (head cells) that keeps IoU >= ``min_overlap`` between a box
+    of ``length x width`` cells and a shifted copy, over CenterNet's three cases."""
+    h, w = length, width
+    a1, b1, c1 = 1.0, h + w, w * h * (1 - min_overlap) / (1 + min_overlap)
+    r1 = (b1 + math.sqrt(max(b1 * b1 - 4 * a1 * c1, 0.0))) / 2
+    a2, b2, c2 = 4.0, 2 * (h + w), (1 - min_overlap) * w * h
+    r2 = (b2 + math.sqrt(max(b2 * b2 - 4 * a2 * c2, 0.0))) / 2
+    a3, b3, c3 = 4 * min_overlap, -2 * min_overlap * (h + w), (min_overlap - 1) * w * h
+    r3 = (b3 + math.sqrt(max(b3 * b3 - 4 * a3 * c3, 0.0))) / 2
+    return min(r1, r2, r3)
+
+
+def make_targets(boxes: np.ndarray, grid: Grid, min_radius: int = 1):
+    """CenterPoint targets for one frame.
+
+    Parameters
+    ----------
+    boxes : ndarray of shape (M, 7), LiDAR ``x y z l w h yaw``
+
+    Returns
+    -------
+    heatmap : ndarray (1, hx, hy) float32, Gaussian peaks of 1 at the box centres
+    reg : ndarray (8, hx, hy) float32, :data:`REG_NAMES` at the centre cells
+    reg_mask : ndarray (hx, hy) float32, 1 at centre cells
+    """
+    hx, hy = grid.out_shape
+    heat = np.zeros((hx, hy), np.float32)
+    reg = np.zeros((len(REG_NAMES), hx, hy), np.float32)
+    mask = np.zeros((hx, hy), np.float32)
+    oc = grid.out_cell
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    # larger boxes first, so a small box's regression target wins a shared cell
+    order = np.argsort(-(boxes[:, 3] * boxes[:, 4]), kind="mergesort")
+    for b in boxes[order]:
+        fx = (b[0] - grid.x_range[0]) / oc
+        fy = (b[1] - grid.y_range[0]) / oc
+        i, j = int(math.floor(fx)), int(math.floor(fy))
+        if not (0 <= i < hx and 0 <= j < hy):
+            continue
+        r = max(min_radius, int(gaussian_radius(b[3] / oc, b[4] / oc)))
+        sigma = (2 * r + 1) / 6
+        i0, i1, j0, j1 = max(0, i - r), min(hx, i + r + 1), max(0, j - r), min(hy, j + r + 1)
+        di = np.arange(i0, i1)[:, None] - i
+        dj = np.arange(j0, j1)[None, :] - j
+        g = np.exp(-(di * di + dj * dj) / (2 * sigma * sigma)).astype(np.float32)
+        np.maximum(heat[i0:i1, j0:j1], g, out=heat[i0:i1, j0:j1])
+        reg[:, i, j] = (fx - i, fy - j, b[2], math.log(b[3]), math.log(b[4]), math.log(b[5]),
+                        math.sin(b[6]), math.cos(b[6]))
+        mask[i, j] = 1.0
+    return heat[None], reg, mask
+
+
+def decode(heat: np.ndarray, reg: np.ndarray, peaks: np.ndarray, grid: Grid,
+           score_threshold: float, max_objects: int):
+    """Boxes from the head's outputs at its peak cells.
+
+    Parameters
+    ----------
+    heat : ndarray (hx, hy), scores in [0, 1]
+    reg : ndarray (8, hx, hy), :data:`REG_NAMES`
+    peaks : ndarray (hx, hy) bool, local maxima of ``heat``
+
+    Returns
+    -------
+    boxes : ndarray (K, 7) LiDAR boxes; scores : ndarray (K,), descending
+    """
+    cand = np.flatnonzero(peaks.ravel() & (heat.ravel() >= score_threshold))
+    s = heat.ravel()[cand]
+    order = np.argsort(-s, kind="mergesort")[:max_objects]
+    cand, s = cand[order], s[order]
+    hx, hy = grid.out_shape
+    i, j = cand // hy, cand % hy
+    r = reg.reshape(len(REG_NAMES), -1)[:, cand].astype(np.float64)
+    oc = grid.out_cell
+    x = grid.x_range[0] + (i + r[0]) * oc
+    y = grid.y_range[0] + (j + r[1]) * oc
+    # sizes clamped to what a road object can be, so an untrained head writes valid files
+    dims = np.exp(np.clip(r[3:6], math.log(0.05), math.log(30.0)))
+    yaw = np.arctan2(r[6], r[7])
+    boxes = np.column_stack([x, y, r[2], dims[0], dims[1], dims[2], yaw])
+    return boxes, s.astype(np.float64)
+
+
+# ----------------------------------------------------------------------------- augmentation
+def aug_matrix(flip: bool, angle: float, scale: float) -> np.ndarray:
+    """2x2 map applied to LiDAR x, y: ``scale * R(angle) @ F`` (F mirrors y when flip)."""
+    f = np.diag([1.0, -1.0 if flip else 1.0])
+    c, s = math.cos(angle), math.sin(angle)
+    return scale * np.array([[c, -s], [s, c]]) @ f
+
+
+def augment(points: np.ndarray, boxes: np.ndarray, flip: bool, angle: float, scale: float):
+    """Mirror about the x axis, rotate about z and scale a scan and its boxes together.
+
+    Returns new arrays; the inputs are not modified.
+    """
+    m = aug_matrix(flip, angle, scale)
+    pts = np.array(points[:, :3], np.float64)
+    pts[:, :2] = pts[:, :2] @ m.T
+    pts[:, 2] *= scale
+    b = np.array(boxes, np.float64).reshape(-1, 7)
+    b[:, :2] = b[:, :2] @ m.T
+    b[:, 2] *= scale
+    b[:, 3:6] *= scale
+    yaw = -b[:, 6] if flip else b[:, 6]
+    b[:, 6] = (yaw + angle + np.pi) % (2 * np.pi) - np.pi
+    return pts, b
+
+
+def fov_mask(grid: Grid, calib: Calib | None, image_size, matrix: np.ndarray | None = None,
+             scale: float = 1.0, height: float = -1.0) -> np.ndarray:
+    """(hx, hy) float32: 1 where a head cell's centre (at LiDAR z = ``height``) projects into
+    the front image. Labels exist only there, so the loss ignores the rest.
+
+    ``matrix``/``scale``: the augmentation applied to the scan (the cell centres are
+    mapped back through it before projection). Without calib, everything counts.
+    """
+    hx, hy = grid.out_shape
+    if calib is None or image_size is None:
+        return np.ones((hx, hy), np.float32)
+    xy = grid.out_cell_centres()
+    z = np.full(len(xy), height * scale)
+    if matrix is not None:
+        xy = xy @ np.linalg.inv(matrix).T
+        z = z / scale
+    rect = calib.lidar_to_rect(np.column_stack([xy, z]))
+    uv, depth = calib.rect_to_image(rect)
+    w, h = image_size
+    # a margin of a few pixels' worth of cells: boxes at the image edge still teach
+    ok = (depth > 0.1) & (uv[:, 0] >= -0.05 * w) & (uv[:, 0] < 1.05 * w)
+    return ok.reshape(hx, hy).astype(np.float32)

@@ -1,0 +1,75 @@
+"""Torch side of the ``bev`` detector: a small strided CNN with one upsampling stage and a
+CenterPoint-style head, its losses and peak extraction. Imported only when torch is
+installed (the ``detector`` extra)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .bev_data import REG_NAMES
+
+
+def _cbr(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout),
+                         nn.ReLU(inplace=True))
+
+
+class BEVNet(nn.Module):
+    """BEV grid ``(B, C, nx, ny)`` -> heatmap logits ``(B, 1, nx/s, ny/s)`` and regression
+    ``(B, 8, nx/s, ny/s)``, ``s`` = ``stride`` (1, 2, 4 or 8).
+
+    The backbone reaches the head resolution with strided convolutions, goes two more
+    times coarser for context, and comes back with one transposed convolution and a skip.
+    """
+
+    def __init__(self, in_channels: int, widths=(24, 32, 64), stride: int = 2):
+        super().__init__()
+        c0, c1, c2 = widths
+        layers, cin = [], in_channels
+        s = stride
+        while s > 1:
+            layers.append(_cbr(cin, c0, 2))
+            cin, s = c0, s // 2
+        layers += [_cbr(cin, c1), _cbr(c1, c1)]
+        self.stem = nn.Sequential(*layers)
+        self.down = nn.Sequential(_cbr(c1, c2, 2), _cbr(c2, c2), _cbr(c2, c2))
+        self.up = nn.Sequential(nn.ConvTranspose2d(c2, c1, 2, 2, bias=False), nn.BatchNorm2d(c1),
+                                nn.ReLU(inplace=True))
+        self.fuse = _cbr(2 * c1, c1)
+        self.heat = nn.Sequential(_cbr(c1, c1), nn.Conv2d(c1, 1, 1))
+        self.reg = nn.Sequential(_cbr(c1, c1), nn.Conv2d(c1, len(REG_NAMES), 1))
+        # start the heatmap at a prior of 0.01 so the focal loss does not explode (CenterNet)
+        nn.init.constant_(self.heat[-1].bias, -4.6)
+
+    def forward(self, x):
+        a = self.stem(x)
+        b = self.up(self.down(a))
+        f = self.fuse(torch.cat([a, b], 1))
+        return self.heat(f), self.reg(f)
+
+
+def focal_loss(logits, target, weight):
+    """CenterNet's penalty-reduced focal loss (alpha 2, beta 4), summed over the cells with
+    ``weight`` 1 and divided by the number of peaks (at least 1)."""
+    p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
+    pos = target.eq(1).float()
+    neg = 1 - pos
+    pos_l = torch.log(p) * (1 - p) ** 2 * pos
+    neg_l = torch.log(1 - p) * p ** 2 * (1 - target) ** 4 * neg
+    n = (pos * weight).sum().clamp(min=1.0)
+    return -((pos_l + neg_l) * weight).sum() / n
+
+
+def reg_loss(pred, target, mask):
+    """L1 over the 8 regression channels at the centre cells, per box."""
+    m = mask.unsqueeze(1)
+    n = mask.sum().clamp(min=1.0)
+    return (F.l1_loss(pred * m, target * m, reduction="sum")) / n
+
+
+def peaks(heat, kernel: int = 3):
+    """Bool mask of local maxima of ``heat`` (B, 1, H, W) over a ``kernel`` window."""
+    mx = F.max_pool2d(heat, kernel, 1, kernel // 2)
+    return heat.eq(mx)

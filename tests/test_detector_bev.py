@@ -1,0 +1,252 @@
+"""The built-in ``bev`` detector: grid features, targets and decoding against brute force,
+augmentation consistency, learning on a hand-made scene (AP computed here with shapely,
+independently of the package), determinism, the prediction contract, bad inputs."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from modest_bench.detectors.base import get_detector
+from modest_bench.detectors.bev_data import Grid, augment, bev_features, decode, make_targets
+from modest_bench.errors import ConfigError, ContractError
+from modest_bench.geometry import points_in_boxes
+from modest_bench.kitti import read_labels
+
+from test_detector_scene import build_scene_data
+
+torch = pytest.importorskip("torch")
+
+#: a small, fast network for tests; the default one is for the demo world
+FAST = dict(widths=(8, 16, 32), batch_size=4, progress=False, threads=2)
+
+
+# ----------------------------------------------------------------------------- numpy side
+def test_bev_features_match_brute_force():
+    rng = np.random.default_rng(1)
+    g = Grid(x_range=(0.0, 8.0), y_range=(-4.0, 4.0), z_range=(-2.0, 2.0), cell=1.0, stride=1, z_slices=2)
+    pts = np.column_stack([rng.uniform(-1, 9, 400), rng.uniform(-5, 5, 400), rng.uniform(-2.5, 2.5, 400)])
+    f = bev_features(pts, g)
+    assert f.shape == (4, 8, 8)
+    want = np.zeros((4, 8, 8))
+    top = np.zeros((8, 8))
+    for x, y, z in pts:
+        if not (0 <= x < 8 and -4 <= y < 4 and -2 <= z < 2):
+            continue
+        i, j, k = int(x), int(y + 4), int((z + 2) / 2)
+        want[k, i, j] += 1
+        want[2, i, j] += 1
+        top[i, j] = max(top[i, j], (z + 2) / 4 + 1e-3)
+    np.testing.assert_allclose(f[:2], np.log1p(want[:2]), rtol=1e-6)
+    np.testing.assert_allclose(f[2], np.log1p(want[2]), rtol=1e-6)
+    np.testing.assert_allclose(f[3], np.minimum(top, 1), rtol=1e-6)
+
+
+def test_targets_decode_round_trip():
+    g = Grid(cell=0.5, stride=2)
+    boxes = np.array([[10.3, -3.7, -1.0, 4.5, 1.9, 1.6, 0.3],
+                      [33.9, 12.2, -0.9, 0.7, 0.6, 1.8, -2.9],
+                      [60.1, 0.4, -1.1, 10.0, 2.5, 3.0, 1.6]])
+    heat, reg, mask = make_targets(boxes, g)
+    assert heat.shape == (1, 80, 80) and reg.shape == (8, 80, 80)
+    assert mask.sum() == 3 and heat.max() == 1.0
+    peaks = heat[0] == 1.0
+    out, scores = decode(heat[0], reg, peaks, g, 0.5, 10)
+    assert np.all(scores == 1.0)
+    got = out[np.lexsort((out[:, 1], out[:, 0]))]
+    want = boxes[np.lexsort((boxes[:, 1], boxes[:, 0]))]
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    # the Gaussian falls off away from the centre
+    i, j = int(10.3), int((-3.7 + 40) / 1.0)
+    assert heat[0, i, j] == 1.0 and 0 < heat[0, i + 1, j] < 1
+
+
+def test_grid_rejects_bad_spans():
+    with pytest.raises(ConfigError, match="x_range"):
+        Grid(x_range=(0.0, 81.0), cell=0.5, stride=2)
+    with pytest.raises(ConfigError, match="cell"):
+        Grid(cell=-1.0)
+
+
+@pytest.mark.parametrize("flip,angle,scale", [(False, 0.0, 1.0), (True, 0.0, 1.0), (True, 0.4, 1.05),
+                                              (False, -0.25, 0.95)])
+def test_augment_keeps_points_in_their_boxes(flip, angle, scale):
+    rng = np.random.default_rng(2)
+    boxes = np.array([[12.0, 3.0, -1.0, 4.5, 1.9, 1.6, 0.7], [25.0, -6.0, -0.9, 0.7, 0.7, 1.8, -1.2]])
+    pts = np.column_stack([rng.uniform(0, 30, 20000), rng.uniform(-10, 10, 20000), rng.uniform(-2, 1, 20000)])
+    before = points_in_boxes(pts, boxes)
+    pts_in, boxes_in = pts.copy(), boxes.copy()
+    p2, b2 = augment(pts, boxes, flip, angle, scale)
+    np.testing.assert_array_equal(pts, pts_in)  # inputs untouched
+    np.testing.assert_array_equal(boxes, boxes_in)
+    # faces are inclusive, so compare away from the faces only
+    shrink = boxes * np.array([1, 1, 1, 0.98, 0.98, 0.98, 1])
+    inner = points_in_boxes(pts, shrink)
+    after = points_in_boxes(p2, b2)
+    assert np.all(after[inner]) and before.sum() > 50
+    assert not np.any(after & ~points_in_boxes(pts, boxes * np.array([1, 1, 1, 1.02, 1.02, 1.02, 1])))
+
+
+# ----------------------------------------------------------------------------- AP, independently
+def _poly(lab, i):
+    from shapely.geometry import Polygon
+
+    x, z, l, w, ry = lab.loc[i, 0], lab.loc[i, 2], lab.dims[i, 2], lab.dims[i, 1], lab.ry[i]
+    c, s = math.cos(ry), math.sin(ry)
+    return Polygon([(x + dx * c + dz * s, z - dx * s + dz * c)
+                    for dx, dz in ((l / 2, w / 2), (-l / 2, w / 2), (-l / 2, -w / 2), (l / 2, -w / 2))])
+
+
+def ap_bev_r40(pred_dir, gt_dir, frames, thr):
+    """KITTI-style R40 AP in camera BEV: greedy by score, strict IoU > thr, shapely polygons."""
+    dets, n_gt = [], 0
+    for f in frames:
+        g = read_labels(Path(gt_dir) / f"{f}.txt")
+        p = read_labels(Path(pred_dir) / f"{f}.txt")
+        n_gt += len(g)
+        gp = [_poly(g, i) for i in range(len(g))]
+        for i in range(len(p)):
+            pp = _poly(p, i)
+            dets.append((p.score[i], f, [pp.intersection(q).area / pp.union(q).area for q in gp]))
+    dets.sort(key=lambda d: -d[0])
+    used, tp = set(), []
+    for _, f, ious in dets:
+        best, arg = thr, None
+        for j, v in enumerate(ious):
+            if v > best and (f, j) not in used:
+                best, arg = v, j
+        tp.append(arg is not None)
+        if arg is not None:
+            used.add((f, arg))
+    if not dets:
+        return 0.0
+    ctp = np.cumsum(tp)
+    rec, prec = ctp / n_gt, ctp / np.arange(1, len(tp) + 1)
+    return 100 * float(np.mean([prec[rec >= r - 1e-12].max(initial=0) for r in np.arange(1, 41) / 40]))
+
+
+# ----------------------------------------------------------------------------- training
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return build_scene_data(tmp_path_factory.mktemp("scene") / "data", n_train=24, n_test=12, seed=0)
+
+
+@pytest.fixture(scope="module")
+def trained(scene, tmp_path_factory):
+    work = tmp_path_factory.mktemp("bev")
+    det = get_detector("bev", epochs=16, lr=4e-3, **FAST)
+    ckpt = det.train(scene, "train", scene / "training" / "label_2", work / "model", seed=0)
+    det.predict(scene, "test", ckpt, work / "pred")
+    return det, ckpt, work / "pred"
+
+
+def test_bev_learns_on_gt(scene, trained, tmp_path):
+    det, ckpt, pred = trained
+    frames = (scene / "ImageSets" / "test.txt").read_text().split()
+    gt = scene / "training" / "label_2"
+    ap = ap_bev_r40(pred, gt, frames, 0.25)
+    # an untrained network of the same shape is the chance level
+    untrained = get_detector("bev", epochs=1, lr=1e-9, **FAST)
+    ck0 = untrained.train(scene, "train", gt, tmp_path / "m0", seed=0)
+    untrained.predict(scene, "test", ck0, tmp_path / "p0")
+    ap0 = ap_bev_r40(tmp_path / "p0", gt, frames, 0.25)
+    assert ap >= 50.0, f"AP_BEV@0.25 {ap:.1f} on the hand-made scene"
+    assert ap > ap0 + 40, (ap, ap0)
+
+
+def test_predictions_follow_the_contract(scene, trained):
+    _, _, pred = trained
+    frames = (scene / "ImageSets" / "test.txt").read_text().split()
+    assert sorted(p.stem for p in pred.glob("*.txt")) == sorted(frames)
+    assert not [p for p in pred.parent.iterdir() if p.name.startswith(".")]  # no temporaries left
+    total = 0
+    for f in frames:
+        lines = [ln.split() for ln in (pred / f"{f}.txt").read_text().splitlines()]
+        assert all(len(ln) == 16 and ln[0] == "Dynamic" for ln in lines)
+        lab = read_labels(pred / f"{f}.txt", require_score=True)
+        total += len(lab)
+        if len(lab):
+            assert np.all((lab.score >= 0) & (lab.score <= 1))
+            assert np.all(lab.loc[:, 2] > 0)  # in front of the camera
+            assert np.all(lab.score[:-1] >= lab.score[1:])
+    assert total > 0
+    try:
+        from modest_bench.evaluation import load_predictions
+    except ImportError:
+        return
+    loaded = load_predictions(pred, frames, strict=True)
+    assert sorted(loaded) == sorted(frames)
+
+
+def test_training_is_deterministic(scene, tmp_path):
+    small = dict(FAST, epochs=1)
+    labels = scene / "training" / "label_2"
+    a = get_detector("bev", **small).train(scene, "train", labels, tmp_path / "a", seed=3)
+    b = get_detector("bev", **small).train(scene, "train", labels, tmp_path / "b", seed=3)
+    c = get_detector("bev", **small).train(scene, "train", labels, tmp_path / "c", seed=4)
+    sa, sb, sc = (torch.load(p, weights_only=True)["state_dict"] for p in (a, b, c))
+    assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert not all(torch.equal(sa[k], sc[k]) for k in sa)
+    det = get_detector("bev", **small)
+    det.predict(scene, "test", a, tmp_path / "pa")
+    det.predict(scene, "test", b, tmp_path / "pb")
+    for f in (tmp_path / "pa").iterdir():
+        assert f.read_bytes() == (tmp_path / "pb" / f.name).read_bytes()
+
+
+def test_warm_start_continues_from_checkpoint(scene, trained, tmp_path):
+    _, ckpt, _ = trained
+    det = get_detector("bev", epochs=1, lr=1e-9, **FAST)
+    out = det.train(scene, "train", scene / "training" / "label_2", tmp_path / "w", seed=0, init_checkpoint=ckpt)
+    s0 = torch.load(ckpt, weights_only=True)["state_dict"]
+    s1 = torch.load(out, weights_only=True)["state_dict"]
+    conv = [k for k in s0 if k.endswith("weight") and s0[k].dim() == 4]
+    assert all(torch.allclose(s0[k], s1[k], atol=1e-5) for k in conv)
+    other = get_detector("bev", epochs=1, widths=(8, 16, 16), progress=False)
+    with pytest.raises(ConfigError, match="warm start"):
+        other.train(scene, "train", scene / "training" / "label_2", tmp_path / "w2", seed=0, init_checkpoint=ckpt)
+
+
+# ----------------------------------------------------------------------------- bad input
+def test_bad_options_are_config_errors():
+    with pytest.raises(ConfigError, match="'epochs' parameter of the bev detector"):
+        get_detector("bev", epochs=0)
+    with pytest.raises(ConfigError, match="bad options"):
+        get_detector("bev", epochz=3)
+    with pytest.raises(ConfigError, match="x_range"):
+        get_detector("bev", x_range="far")
+
+
+def test_missing_label_file_names_it(scene, tmp_path):
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    for f in (scene / "ImageSets" / "train.txt").read_text().split()[1:]:
+        (labels / f"{f}.txt").write_text("")
+    with pytest.raises(ContractError, match=r"000000\.txt: label file is missing"):
+        get_detector("bev", **FAST).train(scene, "train", labels, tmp_path / "m", seed=0)
+    assert not (tmp_path / "m" / "bev.pt").exists()
+
+
+def test_malformed_label_names_file_and_line(scene, tmp_path):
+    labels = tmp_path / "labels"
+    labels.mkdir()
+    for f in (scene / "ImageSets" / "train.txt").read_text().split():
+        (labels / f"{f}.txt").write_text("")
+    (labels / "000003.txt").write_text("Dynamic 0 0 0 0 0 0 0 1.5 1.8 4.0 1 1.7 10 0\n"
+                                       "Dynamic 0 0 0 0 0 0 0 1.5 -1 4.0 1 1.7 10 0.5\n")
+    with pytest.raises(ContractError, match=r"000003\.txt:2: non-positive size"):
+        get_detector("bev", **FAST).train(scene, "train", labels, tmp_path / "m", seed=0)
+
+
+def test_bad_checkpoint_is_rejected_and_nothing_written(scene, tmp_path):
+    bad = tmp_path / "x.pt"
+    bad.write_bytes(b"not a checkpoint")
+    out = tmp_path / "pred"
+    with pytest.raises(ContractError, match="not a bev checkpoint"):
+        get_detector("bev", **FAST).predict(scene, "test", bad, out)
+    assert not out.exists()
+    with pytest.raises(ContractError, match="checkpoint is missing"):
+        get_detector("bev", **FAST).predict(scene, "test", tmp_path / "none.pt", out)
