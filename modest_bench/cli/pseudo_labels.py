@@ -1,0 +1,47 @@
+"""``modest-bench pseudo-labels``: filter a prediction folder into self-training labels."""
+
+from __future__ import annotations
+
+import click
+
+from .options import data_option, executor_options, split_option
+
+
+@click.command("pseudo-labels")
+@data_option()
+@click.option("--pred", "pred_dir", type=click.Path(exists=True, file_okay=False), required=True,
+              help="Prediction folder: one ID.txt (KITTI, camera frame) a frame of SPLIT.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
+              help="Folder to write the pseudo-labels to (must not exist unless --overwrite).")
+@split_option("train")
+@click.option("--no-pp-filter", "no_pp", is_flag=True,
+              help="Skip the PP-percentile filter (MODEST-PP); empty boxes and NMS still apply.")
+@click.option("--percentile", type=click.FloatRange(0, 100), default=20.0, show_default=True,
+              help="Percentile (alpha) of the PP scores of a box's points.")
+@click.option("--gamma", type=float, default=0.7, show_default=True,
+              help="Drop a box whose percentile PP score is above this.")
+@click.option("--nms-iou", type=click.FloatRange(0, 1), default=0.1, show_default=True,
+              help="BEV NMS IoU threshold.")
+@click.option("--min-score", type=float, default=0.0, show_default=True,
+              help="Drop predictions scoring below this first.")
+@executor_options
+@click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
+def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_iou, min_score,
+                  workers, executor, ray_address, overwrite):
+    """Drop predicted boxes that hold no point or (MODEST) whose points are mostly
+    persistent (PP percentile > gamma), then BEV NMS; write Dynamic labels, one file a
+    frame of SPLIT."""
+    from ..reference.pseudo_labels import run_pseudo_label_filter
+
+    rep = run_pseudo_label_filter(data, pred_dir, out_dir, split=split, use_pp=not no_pp,
+                                  percentile=percentile, gamma=gamma, nms_iou=nms_iou,
+                                  min_score=min_score, workers=workers, executor=executor,
+                                  ray_address=ray_address, overwrite=overwrite)
+    t = rep["totals"]
+    pp_part = "empty" if no_pp else "empty or persistent"
+    click.echo(f"pseudo-labels: {rep['frames']} frames, {t['boxes']} boxes -> {t['kept']} kept "
+               f"({t['low_score']} below min score, {t['empty_or_pp']} {pp_part}, {t['nms']} by NMS) "
+               f"-> {rep['out']}")
+    if rep["without_pp"]:
+        click.echo(f"note: {len(rep['without_pp'])} frames had no PP score (no traversals); "
+                   f"PP filter not applied there", err=True)

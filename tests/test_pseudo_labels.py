@@ -1,0 +1,272 @@
+"""Pseudo-label filtering: the per-box decision against brute force, fast == reference,
+and the whole filter (library and CLI) on the hand-built world of test_pp_score."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from shapely.geometry import Point, Polygon
+
+from modest_bench.cli import main
+from modest_bench.dataset import Dataset
+from modest_bench.errors import ConfigError, ContractError, DataError
+from modest_bench.geometry import corners_lidar, labels_to_lidar, lidar_to_labels
+from modest_bench.kitti import Labels, read_labels, write_labels
+from modest_bench.reference.pp_score import compute_pp_scores
+from modest_bench.reference.pseudo_labels import (filter_pseudo_labels, pseudo_label_keep,
+                                                  pseudo_label_keep_reference)
+from test_pp_score import build_world, copy_world
+
+
+def brute_keep(points, boxes, pp, percentile, gamma):
+    """Point-by-point with shapely footprints and a hand-written linear percentile."""
+    keep = []
+    for b in boxes:
+        poly = Polygon(corners_lidar(b[None])[0, :4, :2])
+        vals = [pp[i] if pp is not None else 0.0 for i, p in enumerate(points)
+                if poly.covers(Point(p[0], p[1])) and abs(p[2] - b[2]) <= b[5] / 2]
+        if not vals:
+            keep.append(False)
+            continue
+        if pp is None:
+            keep.append(True)
+            continue
+        vals = sorted(vals)
+        v = (len(vals) - 1) * percentile / 100
+        lo = math.floor(v)
+        hi = min(lo + 1, len(vals) - 1)
+        keep.append(vals[lo] + (vals[hi] - vals[lo]) * (v - lo) <= gamma)
+    return np.array(keep, bool)
+
+
+def random_scene(seed, n_points=600, n_boxes=25):
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform([-12, -12, -2], [12, 12, 2], (n_points, 3))
+    boxes = np.column_stack([rng.uniform(-12, 12, (n_boxes, 2)), rng.uniform(-1, 1, n_boxes),
+                             rng.uniform(0.5, 8, (n_boxes, 3)), rng.uniform(-np.pi, np.pi, n_boxes)])
+    boxes[:5, 3:6] = rng.uniform(0.1, 0.4, (5, 3))  # small enough to be empty, some of them
+    pp = rng.uniform(0, 1, n_points) ** rng.uniform(0.2, 3)
+    return pts, boxes, pp
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("use_pp", [True, False])
+def test_decision_matches_brute_force(seed, use_pp):
+    pts, boxes, pp = random_scene(seed)
+    pp = pp if use_pp else None
+    mixed = []
+    for percentile, gamma in ((20.0, 0.7), (50.0, 0.3), (0.0, 0.5), (100.0, 0.9)):
+        want = brute_keep(pts, boxes, pp, percentile, gamma)
+        ref = pseudo_label_keep_reference(pts, boxes, pp, percentile, gamma)
+        fast = pseudo_label_keep(pts, boxes, pp, percentile, gamma)
+        case = f"seed {seed} pp {use_pp} p {percentile} g {gamma}"
+        np.testing.assert_array_equal(ref, want, err_msg=case)
+        np.testing.assert_array_equal(fast, ref, err_msg=case)
+        mixed.append(0 < want.sum() < len(want))
+    assert any(mixed)  # the cases actually discriminate
+
+
+def test_fast_equals_reference_on_ties_and_faces():
+    rng = np.random.default_rng(5)
+    # PP values on a coarse grid so percentiles land exactly on gamma
+    pts, boxes, _ = random_scene(9, 3000, 60)
+    pp = rng.integers(0, 11, len(pts)) / 10
+    for percentile in (0.0, 10.0, 20.0, 25.0, 50.0, 80.0, 100.0):
+        for gamma in (0.3, 0.5, 0.7):
+            np.testing.assert_array_equal(pseudo_label_keep(pts, boxes, pp, percentile, gamma),
+                                          pseudo_label_keep_reference(pts, boxes, pp, percentile, gamma),
+                                          err_msg=f"p {percentile} g {gamma}")
+    # points exactly on the faces of an axis-aligned box count as inside
+    box = np.array([[0.0, 0.0, 0.0, 2.0, 1.0, 1.0, 0.0]])
+    faces = np.array([[1.0, 0.0, 0.0], [0.0, -0.5, 0.0], [0.0, 0.0, 0.5]])
+    assert pseudo_label_keep(faces[:1], box).tolist() == [True]
+    assert pseudo_label_keep(faces, box, np.array([0.1, 0.9, 0.9]), 20.0, 0.7).tolist() == [True]
+    assert pseudo_label_keep_reference(faces, box, np.array([0.1, 0.9, 0.9]), 20.0, 0.7).tolist() == [True]
+
+
+def test_hand_worked_percentiles():
+    box = np.array([[0.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.3]])
+    pts = np.zeros((5, 3)) + np.linspace(-0.5, 0.5, 5)[:, None] * [1, 0, 0]
+    # 20th percentile of [.1 .5 .9 .95 1]: index 0.8 -> .1 + .8 * .4 = .42
+    pp = np.array([0.9, 0.1, 1.0, 0.5, 0.95])
+    for fn in (pseudo_label_keep, pseudo_label_keep_reference):
+        assert fn(pts, box, pp, 20.0, 0.42 + 1e-12).tolist() == [True]
+        assert fn(pts, box, pp, 20.0, 0.41).tolist() == [False]
+        assert fn(pts, box, np.full(5, 0.7), 20.0, 0.7).tolist() == [True]  # == gamma stays
+        assert fn(pts + 10, box, pp).tolist() == [False]  # no point inside
+
+
+# ----------------------------------------------------------------------------- whole filter
+@pytest.fixture(scope="module")
+def world_pp(tmp_path_factory) -> Path:
+    data = build_world(tmp_path_factory.mktemp("plworld") / "data")
+    compute_pp_scores(data, workers=1, progress=False)
+    return data
+
+
+def write_predictions(data, pred_dir) -> dict:
+    """Per frame: the passing car (0.9), a near duplicate (0.5), the parked car (0.8),
+    a box in the air (0.95). Returns the LiDAR boxes written."""
+    ds = Dataset(data)
+    out = {}
+    for fid in ds.split("train"):
+        calib = ds.calib(fid)
+        gt = labels_to_lidar(ds.labels(fid, "label_full"), calib)  # [moving, parked]
+        dup = gt[0].copy()
+        dup[:2] += 0.2
+        air = gt[0].copy()
+        air[2] += 15.0
+        boxes = np.array([gt[0], dup, gt[1], air])
+        write_labels(Path(pred_dir) / f"{fid}.txt",
+                     lidar_to_labels(boxes, calib, type="Car", score=[0.9, 0.5, 0.8, 0.95]))
+        out[fid] = boxes
+    return out
+
+
+def test_filter_keeps_movers_drops_persistent_empty_and_duplicates(world_pp, tmp_path):
+    pred = tmp_path / "pred"
+    write_predictions(world_pp, pred)
+    before = {p.name: p.read_bytes() for p in pred.iterdir()}
+    ids = Dataset(world_pp).split("train")
+    out = filter_pseudo_labels(world_pp, pred, tmp_path / "pl", workers=1, progress=False)
+    assert sorted(p.stem for p in out.iterdir()) == sorted(ids)
+    last = ids[-1]  # no traversals: PP filter cannot apply there
+    for fid in ids:
+        lines = (out / f"{fid}.txt").read_text().splitlines()
+        assert all(len(line.split()) == 15 and line.startswith("Dynamic ") for line in lines)
+        got = read_labels(out / f"{fid}.txt")
+        src = read_labels(pred / f"{fid}.txt")
+        want = [0, 2] if fid == last else [0]
+        np.testing.assert_array_equal(got.loc, src.loc[want])  # numbers untouched
+        np.testing.assert_array_equal(got.dims, src.dims[want])
+        assert got.score is None
+    nopp = filter_pseudo_labels(world_pp, pred, tmp_path / "nopp", use_pp=False, workers=1, progress=False)
+    for fid in ids:
+        np.testing.assert_array_equal(read_labels(nopp / f"{fid}.txt").loc, read_labels(pred / f"{fid}.txt").loc[[0, 2]])
+    assert {p.name: p.read_bytes() for p in pred.iterdir()} == before
+    # the fast and reference decisions give the same folders, and so does a looser NMS
+    ref = filter_pseudo_labels(world_pp, pred, tmp_path / "ref", fast=False, workers=1, progress=False)
+    assert {p.name: p.read_text() for p in ref.iterdir()} == {p.name: p.read_text() for p in out.iterdir()}
+    loose = filter_pseudo_labels(world_pp, pred, tmp_path / "loose", use_pp=False, nms_iou=0.9, workers=1,
+                                 progress=False)
+    assert len(read_labels(loose / f"{ids[0]}.txt")) == 3
+
+
+def test_empty_prediction_file_gives_empty_labels(world_pp, tmp_path):
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    for fid in Dataset(world_pp).split("train"):
+        (pred / f"{fid}.txt").write_text("")
+    out = filter_pseudo_labels(world_pp, pred, tmp_path / "pl", workers=1, progress=False)
+    assert all(p.read_text() == "" for p in out.iterdir())
+
+
+def test_bad_inputs(world_pp, tmp_path):
+    pred = tmp_path / "pred"
+    write_predictions(world_pp, pred)
+    ids = Dataset(world_pp).split("train")
+    with pytest.raises(ConfigError, match="must differ"):
+        filter_pseudo_labels(world_pp, pred, pred, progress=False)
+    (tmp_path / "exists").mkdir()
+    with pytest.raises(ConfigError, match="exists"):
+        filter_pseudo_labels(world_pp, pred, tmp_path / "exists", progress=False)
+    with pytest.raises(ConfigError, match="'percentile' parameter"):
+        filter_pseudo_labels(world_pp, pred, tmp_path / "x", percentile=120, progress=False)
+    (pred / "999999.txt").write_text("")
+    with pytest.raises(ContractError, match="999999.txt: frame '999999' is not in split"):
+        filter_pseudo_labels(world_pp, pred, tmp_path / "x", progress=False)
+    (pred / "999999.txt").unlink()
+    (pred / f"{ids[1]}.txt").write_text("Car 0 0 0 0 0 0 0 1.5 1.6 4.0 1 2 10 0.5\nCar 0 0 0 0\n")
+    with pytest.raises(ContractError, match=f"{ids[1]}.txt:2: expected 15 or 16 fields"):
+        filter_pseudo_labels(world_pp, pred, tmp_path / "x", workers=1, progress=False)
+    (pred / f"{ids[1]}.txt").unlink()
+    with pytest.raises(ContractError, match=f"frame {ids[1]}: prediction file is missing"):
+        filter_pseudo_labels(world_pp, pred, tmp_path / "x", progress=False)
+    assert not (tmp_path / "x").exists()
+
+
+def test_pp_filter_needs_pp_scores(tmp_path):
+    data = build_world(tmp_path / "d", n_origin=2)
+    pred = tmp_path / "pred"
+    write_predictions(data, pred)
+    with pytest.raises(DataError, match="no PP scores"):
+        filter_pseudo_labels(data, pred, tmp_path / "x", progress=False)
+    assert filter_pseudo_labels(data, pred, tmp_path / "y", use_pp=False, workers=1, progress=False).is_dir()
+    assert not (tmp_path / "x").exists()
+
+
+# ----------------------------------------------------------------------------- CLI
+def run_cli(args, capsys):
+    """Run the console entry point as a user does; stderr without the progress bar."""
+    try:
+        main(args)
+        code = 0
+    except SystemExit as e:
+        code = e.code
+    cap = capsys.readouterr()
+    err = "\n".join(line for line in cap.err.replace("\r", "\n").splitlines()
+                    if line.strip() and "frame/s" not in line and "it/s" not in line)
+    assert "Traceback" not in err
+    return code, cap.out, err
+
+
+def test_cli_pseudo_labels(world_pp, tmp_path, capsys):
+    pred = tmp_path / "pred"
+    write_predictions(world_pp, pred)
+    n = len(Dataset(world_pp).split("train"))
+    code, out, err = run_cli(["pseudo-labels", "--data", str(world_pp), "--pred", str(pred), "--out",
+                              str(tmp_path / "pl"), "--workers", "1"], capsys)
+    assert code == 0, err
+    assert f"{n} frames, {4 * n} boxes -> {n + 1} kept" in out
+    assert "1 frames had no PP score" in err
+    code, out, err = run_cli(["pseudo-labels", "--data", str(world_pp), "--pred", str(pred), "--out",
+                              str(tmp_path / "pl2"), "--no-pp-filter", "--nms-iou", "0.1",
+                              "--percentile", "20", "--gamma", "0.7", "--workers", "1"], capsys)
+    assert code == 0 and f"-> {2 * n} kept" in out
+    # bad input: one line, exit 2, nothing written
+    code, out, err = run_cli(["pseudo-labels", "--data", str(world_pp), "--pred", str(pred), "--out",
+                              str(tmp_path / "pl")], capsys)
+    assert code == 2 and "exists" in err and len(err.strip().splitlines()) == 1
+    code, out, err = run_cli(["pseudo-labels", "--data", str(world_pp), "--pred", str(pred), "--out",
+                              str(tmp_path / "pl3"), "--percentile", "101"], capsys)
+    assert code == 2 and "--percentile" in err and not (tmp_path / "pl3").exists()
+    code, out, err = run_cli(["pseudo-labels", "--data", str(world_pp), "--pred", str(tmp_path / "nope"),
+                              "--out", str(tmp_path / "pl3")], capsys)
+    assert code == 2 and "--pred" in err
+    bad = tmp_path / "bad"
+    write_predictions(world_pp, bad)
+    fid = Dataset(world_pp).split("train")[2]
+    (bad / f"{fid}.txt").write_text("Car 0 0 0 0 0 0 0 1.5 nan 4.0 1 2 10 0.5\n")
+    code, out, err = run_cli(["pseudo-labels", "--data", str(world_pp), "--pred", str(bad), "--out",
+                              str(tmp_path / "pl4"), "--workers", "1"], capsys)
+    assert code == 2 and f"{fid}.txt:1: non-finite number" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "pl4").exists()
+
+
+def test_cli_pp_score(tmp_path, capsys):
+    data = build_world(tmp_path / "d", n_origin=3)
+    code, out, err = run_cli(["pp-score", "--data", str(data), "--workers", "1"], capsys)
+    assert code == 0, err
+    assert "3 frames computed, 0 reused, 1 skipped" in out
+    code, out, err = run_cli(["pp-score", "--data", str(data), "--workers", "1"], capsys)
+    assert code == 0 and "0 frames computed, 3 reused" in out
+    code, out, err = run_cli(["pp-score", "--data", str(data), "--radius", "0"], capsys)
+    assert code == 2 and "--radius" in err
+    code, out, err = run_cli(["pp-score", "--data", str(tmp_path / "missing")], capsys)
+    assert code == 2 and "--data" in err
+    code, out, err = run_cli(["pp-score", "--data", str(data), "--executor", "spark"], capsys)
+    assert code == 2 and "--executor" in err
+    ds = Dataset(data)
+    origin = ds.split("train")[0]
+    scan = ds.traversals[origin][0].frames[0]
+    ds.path("pose", scan).unlink()
+    code, out, err = run_cli(["pp-score", "--data", str(data), "--workers", "1", "--overwrite"], capsys)
+    assert code == 2 and f"frame {scan}" in err and "pose file is missing" in err
+    assert len(err.strip().splitlines()) == 1
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    code, out, err = run_cli(["pp-score", "--data", str(empty)], capsys)
+    assert code == 2 and "meta.json" in err
