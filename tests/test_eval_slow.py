@@ -194,3 +194,62 @@ def slow_evaluate(gt, pred, frames, protocol, classes=None):
             if metric == "bev":
                 out.setdefault("label_quality_bev", {})[key] = lq
     return out
+
+
+# ----------------------------------------------------------------------------- random worlds
+DIMS_HWL = {"Car": (1.6, 1.9, 4.5), "Truck": (3.0, 2.5, 8.0), "Pedestrian": (1.75, 0.7, 0.7),
+            "Cyclist": (1.7, 0.7, 1.8)}
+
+
+def random_world(seed, n_frames=30, max_gt=8, max_fp=5, score_decimals=1, with_score=True,
+                 boundary=(30.0, 50.0, 80.0)):
+    """Random GT and noisy predictions (matched copies, duplicates, false positives).
+
+    Some frames have no GT, some no predictions; scores are rounded (ties); a share of
+    GT sits exactly on range boundaries. Returns (gt, pred, frames).
+    """
+    from modest_bench.kitti import Labels
+
+    rng = np.random.default_rng(seed)
+    classes = list(DIMS_HWL)
+    gt, pred = {}, {}
+    frames = [f"{i:06d}" for i in range(n_frames)]
+    for f in frames:
+        ng = int(rng.integers(0, max_gt + 1)) if rng.random() > 0.1 else 0
+        types = rng.choice(classes, ng, p=[0.6, 0.15, 0.15, 0.1])
+        dims = np.array([DIMS_HWL[t] for t in types]).reshape(-1, 3) * rng.uniform(0.8, 1.2, (ng, 3))
+        loc = np.column_stack([rng.uniform(-15, 15, ng), rng.uniform(1.5, 1.9, ng), rng.uniform(1, 85, ng)])
+        if ng:
+            on_edge = rng.random(ng) < 0.15
+            loc[on_edge, 2] = rng.choice(boundary, int(on_edge.sum()))
+        ry = rng.uniform(-np.pi, np.pi, ng)
+        gt[f] = Labels.from_boxes(loc, dims, ry, type=list(types))
+        keep = rng.random(ng) < 0.75
+        k = int(keep.sum())
+        pl = loc[keep] + rng.normal(0, 0.3, (k, 3))
+        pd = dims[keep] * rng.uniform(0.8, 1.2, (k, 3))
+        pr = ry[keep] + rng.normal(0, 0.2, k)
+        nf = int(rng.integers(0, max_fp + 1))
+        fl = np.column_stack([rng.uniform(-15, 15, nf), rng.uniform(1.5, 1.9, nf), rng.uniform(1, 85, nf)])
+        fd = np.tile([1.6, 1.9, 4.5], (nf, 1))
+        nd = min(2, k)
+        loc_all = np.vstack([pl, fl, pl[:nd] + 0.1])
+        dims_all = np.vstack([pd, fd, pd[:nd]])
+        ry_all = np.concatenate([pr, rng.uniform(-3, 3, nf), pr[:nd]])
+        sc = np.round(rng.uniform(0, 1, len(loc_all)), score_decimals)
+        if rng.random() < 0.1:
+            loc_all, dims_all, ry_all, sc = loc_all[:0], dims_all[:0], ry_all[:0], sc[:0]
+        pred[f] = Labels.from_boxes(loc_all, dims_all, ry_all, score=sc if with_score else None)
+    return gt, pred, frames
+
+
+def assert_close(fast, slow, tol=0.01, path=""):
+    """Every number of ``slow`` (nested dicts) matches ``fast`` to ``tol``."""
+    if isinstance(slow, dict):
+        for k in slow:
+            assert k in fast, f"{path}/{k} missing"
+            assert_close(fast[k], slow[k], tol, f"{path}/{k}")
+    elif slow is None or fast is None:
+        assert slow is None and fast is None, f"{path}: {fast} vs {slow}"
+    else:
+        assert abs(fast - slow) <= tol, f"{path}: fast {fast} vs slow {slow}"
