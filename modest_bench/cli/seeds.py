@@ -1,0 +1,34 @@
+"""``modest-bench seeds``: seed labels of a split (MODEST or the MODEST-PP baseline)."""
+
+from __future__ import annotations
+
+import click
+
+from .options import data_option, executor_options, seed_option, split_option
+
+
+@click.command("seeds")
+@data_option()
+@click.option("--out", "out", required=True, type=click.Path(file_okay=False),
+              help="Label folder to write: OUT/ID.txt (KITTI, type Dynamic) and OUT/manifest.json.")
+@click.option("--variant", type=click.Choice(["modest", "modest-pp"]), default="modest", show_default=True,
+              help="modest: PP-weighted graph + PP filter (needs pp-score); modest-pp: Euclidean graph, no PP.")
+@split_option("train")
+@executor_options
+@seed_option
+@click.option("--overwrite", is_flag=True, help="Redo every frame even when OUT's manifest matches.")
+def seeds(data, out, variant, split, workers, executor, ray_address, seed, overwrite):
+    """Seed boxes for every frame of a split of DATA (resumable: a rerun with the same
+    parameters skips finished frames)."""
+    from ..reference.seeds import generate_seeds, read_seeds_manifest
+
+    path = generate_seeds(data, out, variant=variant, split=split, workers=workers, executor=executor,
+                          ray_address=ray_address, overwrite=overwrite, seed=seed)
+    manifest = read_seeds_manifest(path)
+    n_frames, n_seeds = len(manifest["frames"]), sum(manifest["frames"].values())
+    click.echo(f"{n_seeds} {variant} seeds in {n_frames} frames -> {path}")
+    skipped = manifest["skipped"]
+    if skipped:
+        first = next(iter(skipped.items()))
+        click.echo(f"{len(skipped)} frames skipped (listed in {path / 'manifest.json'}), "
+                   f"e.g. {first[0]}: {first[1]}")
