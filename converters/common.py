@@ -1,0 +1,289 @@
+"""SDK-agnostic part of a conversion: frames -> split -> ids -> KITTI files -> index.
+
+An SDK adapter (``lyft.py``, ``nuscenes.py``) reads its dataset and hands over one
+:class:`~modest_bench.converters.kitti_writer.FrameJob` a LiDAR frame (with ``id`` and
+``split`` still empty); :func:`run_conversion` does the rest:
+
+1. geographic split of whole sequences (``split.py``); straddling sequences dropped;
+2. six-digit frame ids in (sequence, timestamp) order;
+3. every source LiDAR file checked before anything is written;
+4. a plan file (``DATA/.convert_plan.json``) pins the parameters: a rerun with the same
+   plan resumes (finished frames are skipped), a different plan needs ``overwrite``;
+5. frames converted in parallel (``executors.map_frames``);
+6. ``frames.jsonl``, ``ImageSets/``, ``traversals.jsonl``, and ``meta.json`` last, so a
+   folder with ``meta.json`` is a complete dataset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import warnings
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+from modest_bench import __version__
+from modest_bench.errors import ConfigError, ContractError, DataError
+from modest_bench.executors import map_frames
+from modest_bench.io_utils import write_json, write_jsonl, write_text
+from modest_bench.kitti import GT_CLASSES, Calib
+
+from .kitti_writer import FrameJob, convert_frame, remove_stale_tmp, source_points
+from .split import split_sequences
+from .traversals import TraversalParams, build_traversal_index
+
+#: bumped whenever the output of the same input changes
+CONVERTER_VERSION = "1"
+PLAN_FILE = ".convert_plan.json"
+
+#: camera x = -LiDAR y, camera y = -LiDAR z, camera z = LiDAR x (ARCHITECTURE.md)
+AXIS_PERMUTATION = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+
+#: Lyft category -> grouped GT class (DESIGN.md); categories not listed are left out
+LYFT_CLASSES = {
+    "car": "Car",
+    "truck": "Truck", "bus": "Truck", "other_vehicle": "Truck", "emergency_vehicle": "Truck",
+    "construction_vehicle": "Truck", "trailer": "Truck",
+    "pedestrian": "Pedestrian",
+    "bicycle": "Cyclist", "motorcycle": "Cyclist",
+}
+
+#: nuScenes category (a trailing ".*" matches every sub-category) -> grouped GT class
+NUSCENES_CLASSES = {
+    "vehicle.car": "Car",
+    "vehicle.truck": "Truck", "vehicle.bus.*": "Truck", "vehicle.emergency.*": "Truck",
+    "vehicle.construction": "Truck", "vehicle.trailer": "Truck",
+    "human.pedestrian.*": "Pedestrian",
+    "vehicle.bicycle": "Cyclist", "vehicle.motorcycle": "Cyclist",
+}
+
+
+def map_category(name: str, class_map: dict):
+    """Grouped class of a source category, or None when it stays out."""
+    if name in class_map:
+        return class_map[name]
+    for key, cls in class_map.items():
+        if key.endswith(".*") and name.startswith(key[:-1]):
+            return cls
+    return None
+
+
+# ----------------------------------------------------------------------------- geometry
+def rigid(rotation_wxyz, translation) -> np.ndarray:
+    """4x4 transform of a calibrated_sensor / ego_pose record."""
+    from .kitti_writer import quaternion_matrix
+
+    m = np.eye(4)
+    m[:3, :3] = quaternion_matrix(rotation_wxyz)
+    m[:3, 3] = np.asarray(translation, np.float64)
+    return m
+
+
+def lidar_frame(lidar_cs: dict, ego_pose: dict):
+    """The converted LiDAR frame: sensor origin, ego axes.
+
+    Returns
+    -------
+    sensor_rotation : ndarray (3, 3), sensor axes -> ego axes (applied to the points)
+    pose : ndarray (4, 4), converted LiDAR frame -> world
+    """
+    cs = rigid(lidar_cs["rotation"], lidar_cs["translation"])
+    to_ego = np.eye(4)
+    to_ego[:3, 3] = cs[:3, 3]  # translation only: the axes stay the ego's
+    pose = rigid(ego_pose["rotation"], ego_pose["translation"]) @ to_ego
+    return cs[:3, :3], pose
+
+
+def camera_calib(lidar_cs: dict, camera_cs: dict) -> Calib:
+    """KITTI calibration of the converted frame with the real front camera.
+
+    ``Tr_velo_to_cam = [perm | -perm c]`` with ``c`` the camera position in the
+    converted LiDAR frame, ``R0_rect = I``, and ``P2 = K [R_res | 0]`` where
+    ``R_res = R_cam^T perm^T`` turns the permuted axes into the real camera's, so
+    projecting with P2 is exactly projecting with the real camera.
+    """
+    K = np.asarray(camera_cs.get("camera_intrinsic"), np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[2, 2] == 0:
+        raise DataError(f"camera calibrated_sensor {camera_cs.get('token')}: camera_intrinsic "
+                        f"must be a finite 3x3 matrix")
+    cam = rigid(camera_cs["rotation"], camera_cs["translation"])
+    c = cam[:3, 3] - np.asarray(lidar_cs["translation"], np.float64)
+    tr = np.zeros((3, 4))
+    tr[:, :3] = AXIS_PERMUTATION
+    tr[:, 3] = -AXIS_PERMUTATION @ c
+    p2 = np.zeros((3, 4))
+    p2[:, :3] = K @ cam[:3, :3].T @ AXIS_PERMUTATION.T
+    return Calib(P0=p2.copy(), P1=p2.copy(), P2=p2, P3=p2.copy(), R0_rect=np.eye(3),
+                 Tr_velo_to_cam=tr, Tr_imu_to_velo=np.eye(4)[:3])
+
+
+def heading(pose: np.ndarray) -> float:
+    """World yaw of the LiDAR x axis, radians."""
+    return float(np.arctan2(pose[1, 0], pose[0, 0]))
+
+
+# ----------------------------------------------------------------------------- conversion
+def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dict, axis: str,
+                   cutoff, test_share, traversal: TraversalParams, extra_meta: dict | None = None,
+                   workers=None, executor="local", ray_address=None, overwrite=False,
+                   progress=True) -> Path:
+    """Split, number, write and index the frames an adapter collected.
+
+    Parameters
+    ----------
+    jobs : list of FrameJob
+        One a LiDAR frame, ``id`` and ``split`` unset; sweeps have ``keyframe=False``.
+    out : path
+        The DATA folder (created; resumed when it holds the same plan).
+    axis, cutoff, test_share
+        Geographic split (see :func:`~modest_bench.converters.split.split_sequences`).
+    traversal : TraversalParams
+
+    Returns
+    -------
+    Path of DATA.
+    """
+    out = Path(out)
+    traversal.check("convert")
+    if axis not in ("x", "y"):
+        raise ConfigError(f"The 'axis' parameter of convert must be one of ('x', 'y'). Got {axis!r} instead.")
+    if not jobs:
+        raise DataError("no LiDAR frames to convert (check the location / scene filters)")
+    col = 0 if axis == "x" else 1
+    by_seq: dict = {}
+    for j in jobs:
+        by_seq.setdefault(j.sequence, []).append(j.pose[col, 3])
+    split = split_sequences({s: np.array(v) for s, v in by_seq.items()}, cutoff, axis=axis,
+                            test_share=test_share)
+    kept = [j for j in jobs if split.assignment[j.sequence] != "dropped"]
+    kept.sort(key=lambda j: (j.sequence, j.timestamp, j.tokens.get("lidar", "")))
+    width = max(6, len(str(len(kept) - 1)))
+    truncated = []
+    for i, j in enumerate(kept):
+        j.id = f"{i:0{width}d}"
+        j.split = split.assignment[j.sequence]
+        try:
+            n, extra = source_points(j.lidar_path)
+        except FileNotFoundError:
+            raise DataError(f"frame {j.id} (sequence {j.sequence}, lidar token "
+                            f"{j.tokens.get('lidar')}): lidar file is missing: {j.lidar_path}") from None
+        if extra:
+            if j.reader != "lyft":
+                raise ContractError(f"frame {j.id}: size is not a multiple of 5 float32 "
+                                    f"(x y z intensity ring)", j.lidar_path)
+            truncated.append({"frame": j.id, "file": j.lidar_path, "dropped_bytes": int(extra)})
+        j.expected_points = n
+    for t in truncated:
+        warnings.warn(f"{t['file']}: size is not a multiple of 5 float32; the last "
+                      f"{t['dropped_bytes']} bytes (an incomplete point) are dropped (frame {t['frame']})",
+                      stacklevel=3)
+
+    plan = {"converter_version": CONVERTER_VERSION, "source": source, "version": version,
+            "split": {"axis": axis, "cutoff": split.cutoff}, "traversal": traversal.to_dict(),
+            "frames": hashlib.sha256(json.dumps(
+                [[j.id, j.tokens.get("lidar"), j.lidar_path, j.plane_z_max] for j in kept]).encode()
+            ).hexdigest()}
+    _prepare_out(out, plan, overwrite)
+    remove_stale_tmp(out)
+    summaries = map_frames(partial(convert_frame, root=str(out)), kept, workers=workers,
+                           executor=executor, ray_address=ray_address, desc=f"convert {source}",
+                           progress=progress)
+
+    rows = [{"id": j.id, "sequence": j.sequence, "timestamp": j.timestamp, "tokens": j.tokens,
+             "xy": [float(j.pose[0, 3]), float(j.pose[1, 3])], "yaw": heading(j.pose),
+             "split": j.split, "image_size": [int(j.image_size[0]), int(j.image_size[1])],
+             "keyframe": bool(j.keyframe)} for j in kept]
+    write_jsonl(out / "frames.jsonl", rows)
+    ids = {s: [j.id for j in kept if j.split == s and j.keyframe] for s in ("train", "test")}
+    for name, key in (("train", "train"), ("test", "test"), ("val", "test")):
+        write_text(out / "ImageSets" / f"{name}.txt", "".join(i + "\n" for i in ids[key]))
+    index_rows = traversal_rows(kept, traversal)
+    write_jsonl(out / "traversals.jsonl", index_rows)
+    meta = _meta(kept, summaries, split, plan, class_map, traversal, index_rows, truncated)
+    meta.update(extra_meta or {})
+    write_json(out / "meta.json", meta)
+    return out
+
+
+def traversal_rows(kept: list, traversal: TraversalParams) -> list:
+    """traversals.jsonl rows: train keyframes as origins, every train frame as candidate."""
+    train = [j for j in kept if j.split == "train"]
+    if not train:
+        return []
+    xy = np.array([[j.pose[0, 3], j.pose[1, 3]] for j in train])
+    yaw = np.array([heading(j.pose) for j in train])
+    seq = np.array([j.sequence for j in train])
+    ts = np.array([j.timestamp for j in train], np.float64)
+    origins = np.array([i for i, j in enumerate(train) if j.keyframe], np.int64)
+    index = build_traversal_index(xy, yaw, seq, ts, origins, traversal)
+    return [{"frame": train[o].id,
+             "traversals": [{"sequence": str(s), "frames": [train[f].id for f in fr]} for s, fr in trav]}
+            for o, trav in index.items()]
+
+
+def _prepare_out(out: Path, plan: dict, overwrite: bool) -> None:
+    plan_path = out / PLAN_FILE
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        ours = plan_path.is_file() or (out / "meta.json").is_file()
+        same = False
+        if plan_path.is_file():
+            try:
+                same = json.loads(plan_path.read_text()) == plan
+            except json.JSONDecodeError:
+                same = False
+        if same:
+            return  # resume
+        if not ours:
+            raise ConfigError(f"{out}: exists, is not empty and is not a converted dataset; "
+                              f"choose another --out")
+        if not overwrite:
+            raise ConfigError(f"{out}: holds a conversion with other parameters or inputs; "
+                              f"pass --overwrite to replace it")
+        shutil.rmtree(out)
+    write_json(out / PLAN_FILE, plan)
+
+
+def _meta(kept, summaries, split, plan, class_map, traversal, index_rows, truncated) -> dict:
+    gt = {kind: {c: 0 for c in GT_CLASSES} for kind in ("label_2", "label_full")}
+    images, skipped, planes = {}, 0, 0
+    for s in summaries:
+        skipped += s["skipped"]
+        planes += bool(s.get("plane"))
+        if s.get("image"):
+            images[s["image"]] = images.get(s["image"], 0) + 1
+        for kind in gt:
+            for c, n in s.get(kind, {}).items():
+                gt[kind][c] += n
+    key = {s: [j for j in kept if j.split == s and j.keyframe] for s in ("train", "test")}
+    return {
+        "source": plan["source"],
+        "version": plan["version"],
+        "converter": "modest_bench.converters",
+        "converter_version": CONVERTER_VERSION,
+        "modest_bench_version": __version__,
+        "lidar_frame": "origin at the LiDAR sensor, ego axes (x forward, y left, z up)",
+        "split": split.to_dict(),
+        "class_map": dict(class_map),
+        "classes": list(GT_CLASSES),
+        "counts": {
+            "frames": {"train": len(key["train"]), "test": len(key["test"]),
+                       "sweeps": sum(1 for j in kept if not j.keyframe), "total": len(kept)},
+            "sequences": {"train": len(split.sequences("train")), "test": len(split.sequences("test")),
+                          "dropped": len(split.sequences("dropped"))},
+            "gt": gt,
+            "traversal_frames": len(index_rows),
+            "images": images,
+            "planes": planes,
+            "resumed_frames": skipped,
+        },
+        "traversal": traversal.to_dict(),
+        "window": [float(traversal.window[0]), float(traversal.window[1])],
+        "step": float(traversal.step),
+        "dropped_sequences": split.sequences("dropped"),
+        "truncated_lidar": truncated,
+    }

@@ -1,0 +1,162 @@
+"""Lyft Level 5 -> KITTI format, through ``lyft_dataset_sdk``.
+
+One frame a LIDAR_TOP keyframe of every scene; ground truth from the sample's
+annotations, the front camera (CAM_FRONT) for calib, FOV and image. The default split
+is PROTOCOL.md's: world y < 1700 m train, >= 1700 m test.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+from pathlib import Path
+
+import numpy as np
+
+from modest_bench.errors import ConfigError, ContractError, DataError
+
+from .common import LYFT_CLASSES, camera_calib, lidar_frame, map_category, run_conversion
+from .kitti_writer import FrameJob
+from .traversals import HEADING_TOL_DEG, TraversalParams
+
+#: the 13 tables both SDKs need
+TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
+          "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility")
+
+LIDAR_Z_MAX = -1.5  # ground-plane candidates (PROTOCOL.md, Lyft)
+
+
+def find_json_path(raw: Path, json_path=None) -> Path:
+    """The table folder: ``json_path`` if given, else the one folder of RAW (or RAW
+    itself) that holds ``sample_data.json``."""
+    if json_path is not None:
+        p = Path(json_path)
+        if not p.is_absolute() and not p.exists():
+            p = raw / p
+        if not p.is_dir():
+            raise ConfigError(f"--json-path {json_path}: no such folder")
+        return p
+    found = [d for d in [raw, *sorted(x for x in raw.iterdir() if x.is_dir())]
+             if (d / "sample_data.json").is_file() or (d / "scene.json").is_file()]
+    if len(found) != 1:
+        where = ", ".join(str(d) for d in found) or "none"
+        raise ConfigError(f"{raw}: cannot tell which folder holds the Lyft tables "
+                          f"(found: {where}); pass --json-path")
+    return found[0]
+
+
+def check_tables(json_path: Path) -> None:
+    for t in TABLES:
+        if not (json_path / f"{t}.json").is_file():
+            raise ContractError(f"table {t}.json is missing (the SDK needs all 13)", json_path / f"{t}.json")
+
+
+def load_lyft(raw, json_path=None):
+    """Open a raw Lyft dataset with the SDK; bad layout -> ContractError naming the file."""
+    from lyft_dataset_sdk.lyftdataset import LyftDataset
+
+    raw = Path(raw)
+    if not raw.is_dir():
+        raise ConfigError(f"--raw {raw}: no such folder")
+    jp = find_json_path(raw, json_path)
+    check_tables(jp)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            return LyftDataset(data_path=raw, json_path=jp, verbose=False), jp
+    except (FileNotFoundError, KeyError, ValueError) as e:
+        raise ContractError(f"the Lyft SDK cannot load the tables ({type(e).__name__}: {e})", jp) from None
+
+
+def lyft_jobs(ds, *, lidar="LIDAR_TOP", camera="CAM_FRONT", planes=False) -> list:
+    """One FrameJob a LiDAR keyframe of every scene (no id, no split yet)."""
+    # grouped from the sample table rather than walked along ``next``: a partial table
+    # (the public sample holds one sample of a 126-sample scene) has dangling links
+    scenes = {s["token"]: s for s in ds.scene}
+    jobs = []
+    for sample in sorted(ds.sample, key=lambda r: (r["timestamp"], r["token"])):
+        scene = scenes.get(sample["scene_token"])
+        if scene is None:
+            raise DataError(f"sample {sample['token']}: its scene {sample['scene_token']} is not in scene.json")
+        jobs.append(_job(ds, scene, sample, lidar, camera, planes))
+    return jobs
+
+
+def _job(ds, scene, sample, lidar, camera, planes) -> FrameJob:
+    where = f"scene {scene['name']}, sample {sample['token']}"
+    for ch in (lidar, camera):
+        if ch not in sample["data"]:
+            raise DataError(f"{where}: no {ch} sample_data")
+    sd = ds.get("sample_data", sample["data"][lidar])
+    cam_sd = ds.get("sample_data", sample["data"][camera])
+    lidar_cs = ds.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    cam_cs = ds.get("calibrated_sensor", cam_sd["calibrated_sensor_token"])
+    rot, pose = lidar_frame(lidar_cs, ds.get("ego_pose", sd["ego_pose_token"]))
+    centre, wlh, quat, types, anns = [], [], [], [], []
+    for ann_token in sample["anns"]:
+        ann = ds.get("sample_annotation", ann_token)
+        cls = map_category(ann["category_name"], LYFT_CLASSES)
+        if cls is None:
+            continue
+        centre.append(ann["translation"])
+        wlh.append(ann["size"])
+        quat.append(ann["rotation"])
+        types.append(cls)
+        anns.append(ann_token)
+    size = (int(cam_sd.get("width") or 0), int(cam_sd.get("height") or 0))
+    if min(size) <= 0:
+        raise DataError(f"{where}: {camera} sample_data has no width/height")
+    return FrameJob(
+        id="", sequence=scene["name"], timestamp=float(sd["timestamp"]), keyframe=True,
+        tokens={"scene": scene["token"], "sample": sample["token"], "lidar": sd["token"],
+                "camera": cam_sd["token"]},
+        lidar_path=str(ds.get_sample_data_path(sd["token"])), reader="lyft",
+        sensor_rotation=rot, pose=pose, calib=camera_calib(lidar_cs, cam_cs), image_size=size,
+        image_path=str(ds.get_sample_data_path(cam_sd["token"])),
+        box_centre=np.array(centre, np.float64).reshape(-1, 3),
+        box_wlh=np.array(wlh, np.float64).reshape(-1, 3),
+        box_rotation=np.array(quat, np.float64).reshape(-1, 4), box_type=types,
+        plane_z_max=LIDAR_Z_MAX if planes else None,
+    )
+
+
+def convert_lyft(raw, out, *, json_path=None, axis="y", cutoff=1700.0, test_share=None,
+                 window=(0.0, 70.0), step=2.0, match_radius=3.0, heading_tol=HEADING_TOL_DEG,
+                 min_traversals=2, lidar="LIDAR_TOP", camera="CAM_FRONT", planes=False,
+                 workers=None, executor="local", ray_address=None, overwrite=False,
+                 progress=True) -> Path:
+    """Convert a raw Lyft Level 5 dataset to the converted-dataset layout of DESIGN.md.
+
+    Parameters
+    ----------
+    raw : path
+        The dataset root (``sample_data`` file names are relative to it).
+    out : path
+        The DATA folder to write (resumed when it holds the same conversion).
+    json_path : path, optional
+        The table folder; by default the one folder of RAW holding ``sample_data.json``.
+    axis, cutoff, test_share
+        Geographic split: world ``axis`` < ``cutoff`` (metres) train, >= test;
+        ``cutoff="auto"`` picks the cutoff giving ``test_share`` of the frames to test.
+    window, step, match_radius, heading_tol, min_traversals
+        The traversal rule (metres, degrees; see ``traversals.py``).
+    planes : bool
+        Also write RANSAC ground planes (``planes/ID.txt``).
+    workers, executor, ray_address
+        Parallelism (``modest_bench.executors.map_frames``).
+    overwrite : bool
+        Replace an existing conversion made with other parameters.
+
+    Returns
+    -------
+    Path of the DATA folder.
+    """
+    ds, jp = load_lyft(raw, json_path)
+    jobs = lyft_jobs(ds, lidar=lidar, camera=camera, planes=planes)
+    params = TraversalParams(tuple(float(v) for v in window), float(step), float(match_radius),
+                             float(heading_tol), int(min_traversals))
+    return run_conversion(jobs, out, source="lyft", version=jp.name, class_map=LYFT_CLASSES,
+                          axis=axis, cutoff=cutoff, test_share=test_share, traversal=params,
+                          extra_meta={"raw": str(Path(raw).resolve()), "lidar_channel": lidar,
+                                      "camera_channel": camera},
+                          workers=workers, executor=executor, ray_address=ray_address,
+                          overwrite=overwrite, progress=progress)

@@ -1,0 +1,126 @@
+"""``modest-bench convert lyft|nuscenes``: raw logs -> geographically split KITTI format."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import click
+
+from .options import executor_options
+
+
+class CutoffType(click.ParamType):
+    name = "METRES|auto"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, float) or value == "auto":
+            return value
+        try:
+            v = float(value)
+        except ValueError:
+            self.fail(f"{value!r} is neither a number nor 'auto'", param, ctx)
+        if v != v or v in (float("inf"), float("-inf")):
+            self.fail(f"{value!r} is not finite", param, ctx)
+        return v
+
+
+def _common(default_axis, default_cutoff, default_window):
+    def deco(f):
+        opts = [
+            click.option("--raw", type=click.Path(exists=True, file_okay=False, path_type=Path),
+                         required=True, help="The raw dataset root."),
+            click.option("--out", type=click.Path(path_type=Path), required=True,
+                         help="The converted dataset folder to write (DATA)."),
+            click.option("--axis", type=click.Choice(["x", "y"]), default=default_axis, show_default=True,
+                         help="World axis of the geographic split."),
+            click.option("--cutoff", type=CutoffType(), default=default_cutoff, show_default=True,
+                         help="Split line in metres on AXIS (below: train, at or above: test), or 'auto'."),
+            click.option("--test-share", type=click.FloatRange(0, 1, min_open=True, max_open=True),
+                         default=None, help="With --cutoff auto: the share of frames to put in test."),
+            click.option("--window", type=(float, float), default=default_window, show_default=True,
+                         metavar="LO HI", help="Aggregation window along the road, metres."),
+            click.option("--step", type=click.FloatRange(0, min_open=True), default=2.0, show_default=True,
+                         help="One traversal scan every STEP metres of the window."),
+            click.option("--match-radius", type=click.FloatRange(0, min_open=True), default=3.0,
+                         show_default=True, help="Max BEV distance of another traversal's nearest pose, metres."),
+            click.option("--heading-tol", type=click.FloatRange(0, 180, min_open=True), default=45.0,
+                         show_default=True, help="Max heading difference of a traversal, degrees."),
+            click.option("--min-traversals", type=click.IntRange(min=1), default=2, show_default=True,
+                         help="Index a train frame only with at least this many other traversals."),
+            click.option("--planes/--no-planes", default=False, show_default=True,
+                         help="Also write RANSAC ground planes (planes/ID.txt)."),
+            click.option("--overwrite", is_flag=True, help="Replace a conversion made with other parameters."),
+            click.option("--quiet", is_flag=True, help="No progress bar."),
+        ]
+        for o in reversed(opts):
+            f = o(f)
+        return executor_options(f)
+    return deco
+
+
+def _check_split(cutoff, test_share):
+    if cutoff == "auto" and test_share is None:
+        raise click.UsageError("--cutoff auto needs --test-share (e.g. 0.3)")
+    if cutoff != "auto" and test_share is not None:
+        raise click.UsageError("--test-share only applies with --cutoff auto")
+
+
+def _run(fn, raw, out, quiet, **kw):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        data = fn(raw, out, progress=not quiet, **kw)
+    for w in caught:
+        click.echo(f"Warning: {w.message}", err=True)
+    meta = json.loads((data / "meta.json").read_text())
+    c = meta["counts"]
+    click.echo(f"{data}: {c['frames']['train']} train / {c['frames']['test']} test frames "
+               f"({c['sequences']['train']} / {c['sequences']['test']} sequences, "
+               f"{c['sequences']['dropped']} straddling dropped), cutoff {meta['split']['axis']} = "
+               f"{meta['split']['cutoff']:g} m, {c['traversal_frames']} train frames with traversals"
+               + (f", {c['frames']['sweeps']} sweeps" if c["frames"]["sweeps"] else ""))
+
+
+@click.group()
+def convert():
+    """Re-split a raw dataset geographically, export KITTI format, index traversals."""
+
+
+@convert.command("lyft")
+@_common("y", 1700.0, (0.0, 70.0))
+@click.option("--json-path", type=click.Path(path_type=Path), default=None,
+              help="Folder of the 13 JSON tables (default: the one folder of RAW holding them).")
+def lyft(raw, out, json_path, axis, cutoff, test_share, window, step, match_radius, heading_tol,
+         min_traversals, planes, overwrite, quiet, workers, executor, ray_address):
+    """Lyft Level 5 (LIDAR_TOP keyframes, CAM_FRONT)."""
+    from ..converters.lyft import convert_lyft
+
+    _check_split(cutoff, test_share)
+    _run(convert_lyft, raw, out, quiet, json_path=json_path, axis=axis, cutoff=cutoff,
+         test_share=test_share, window=window, step=step, match_radius=match_radius,
+         heading_tol=heading_tol, min_traversals=min_traversals, planes=planes,
+         workers=workers, executor=executor, ray_address=ray_address, overwrite=overwrite)
+
+
+@convert.command("nuscenes")
+@_common("x", 1500.0, (0.0, 30.0))
+@click.option("--version", "version", default=None, metavar="V",
+              help="Table folder, e.g. v1.0-trainval (default: the one v1.0-* folder of RAW).")
+@click.option("--location", default="boston-seaport", show_default=True,
+              help="Keep the scenes of this log location ('all': every location).")
+@click.option("--sweeps/--no-sweeps", default=True, show_default=True,
+              help="Also export the non-key sweeps for traversal aggregation.")
+def nuscenes(raw, out, version, location, sweeps, axis, cutoff, test_share, window, step,
+             match_radius, heading_tol, min_traversals, planes, overwrite, quiet, workers,
+             executor, ray_address):
+    """nuScenes (LIDAR_TOP keyframes and sweeps, CAM_FRONT)."""
+    from ..converters.nuscenes import convert_nuscenes
+
+    _check_split(cutoff, test_share)
+    _run(convert_nuscenes, raw, out, quiet, version=version,
+         location=None if location == "all" else location, sweeps=sweeps, axis=axis,
+         cutoff=cutoff, test_share=test_share, window=window, step=step,
+         match_radius=match_radius, heading_tol=heading_tol, min_traversals=min_traversals,
+         planes=planes, workers=workers, executor=executor, ray_address=ray_address,
+         overwrite=overwrite)
