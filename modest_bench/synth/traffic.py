@@ -1,0 +1,167 @@
+"""Mobile objects of one traversal: moving traffic, parked cars, pedestrians, cyclists.
+
+Every traversal (one drive on one day) draws its own mobile objects, except the
+*persistent* parked cars of the district, which stand in the same slot on every day
+(the case where ephemerality, and so the PP score, cannot tell them from background).
+
+Objects never collide: all objects of one lane (or sidewalk band, or bike lane) move at
+that lane's common speed along the ring, spaced at least a few metres apart; the ego
+car drives in lane 1 at its lane's speed, so nobody drives through it either.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import world as W
+
+# (category, shape, share) of vehicles in the lanes
+VEHICLE_MIX = (("car", "car", 0.68), ("other_vehicle", "other_vehicle", 0.1), ("truck", "truck", 0.08),
+               ("bus", "bus", 0.05), ("emergency_vehicle", "emergency_vehicle", 0.02),
+               ("motorcycle", "motorcycle", 0.07))
+
+
+def object_size(category: str, rng) -> tuple:
+    """(l, w, h) metres of a category, from realistic distributions (PROTOCOL.md)."""
+    u = rng.uniform
+    if category == "car":
+        return W._car_size(rng)
+    if category == "truck":
+        return float(u(6.0, 10.0)), float(u(2.3, 2.6)), float(u(2.8, 3.4))
+    if category == "bus":
+        return float(u(11.0, 13.0)), float(u(2.8, 3.0)), float(u(3.2, 3.5))
+    if category == "other_vehicle":
+        return float(u(5.0, 6.2)), float(u(1.95, 2.2)), float(u(1.9, 2.5))
+    if category == "emergency_vehicle":
+        return float(u(4.8, 5.6)), float(u(1.9, 2.1)), float(u(1.7, 2.0))
+    if category == "pedestrian":
+        return float(u(0.5, 0.85)), float(u(0.55, 0.8)), float(np.clip(rng.normal(1.72, 0.08), 1.5, 1.92))
+    if category == "bicycle":
+        return float(u(1.6, 1.9)), float(u(0.55, 0.75)), float(u(1.6, 1.85))
+    if category == "motorcycle":
+        return float(u(1.9, 2.3)), float(u(0.7, 0.9)), float(u(1.4, 1.7))
+    raise ValueError(category)
+
+
+@dataclass
+class Actors:
+    """The mobile objects of one traversal, as arrays of length K.
+
+    Motion is along the ring: ``s(t) = s0 + direction * speed * t`` at a fixed lateral
+    ``offset``; heading is the road's, turned by pi when ``direction < 0``.
+    """
+
+    category: list       # dataset-neutral category names (meshes.SHAPES)
+    size: np.ndarray     # (K, 3) l, w, h metres
+    s0: np.ndarray       # (K,) metres
+    offset: np.ndarray   # (K,) metres
+    direction: np.ndarray  # (K,) +1 / -1
+    speed: np.ndarray    # (K,) m/s, 0 for parked / standing
+    yaw_jitter: np.ndarray  # (K,) radians added to the heading
+    persistent: np.ndarray  # (K,) bool: parked in the same place every traversal
+
+    def __len__(self):
+        return len(self.category)
+
+    def poses(self, district: W.District, t: float):
+        """Local poses at time ``t`` (s): x, y, z (ground under the centre), yaw, each (K,)."""
+        s = self.s0 + self.direction * self.speed * t
+        x, y, h = district.ring.point(s, self.offset)
+        yaw = h + np.where(self.direction < 0, np.pi, 0.0) + self.yaw_jitter
+        return x, y, district.ground.height(x, y), np.mod(yaw + np.pi, 2 * np.pi) - np.pi
+
+
+def _fill_lane(rng, perimeter, density, min_gap, categories, keep_out=None):
+    """Positions s (sorted) and categories of objects spaced along a loop.
+
+    ``density`` objects per 100 m on average; ``keep_out`` (s, half-length) is a stretch
+    left empty at t = 0 (the ego car's place in its own lane).
+    """
+    out = []
+    s = float(rng.uniform(0, 30))
+    while True:
+        cat = categories(rng)
+        l, w, h = object_size(cat, rng)
+        s += l / 2 + min_gap + float(rng.exponential(100.0 / max(density, 1e-6)))
+        if s + l / 2 + min_gap > perimeter:
+            break
+        if keep_out is not None:
+            d = (s - keep_out[0] + perimeter / 2) % perimeter - perimeter / 2
+            if abs(d) < keep_out[1] + l / 2:
+                s += l / 2
+                continue
+        out.append((cat, (l, w, h), s))
+        s += l / 2
+    return out
+
+
+def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int, ego_speed: float,
+                vehicle_density: float = 1.2, parked_fraction: float = 0.45, pedestrian_density: float = 3.0,
+                standing_density: float = 1.0, cyclist_density: float = 0.4) -> Actors:
+    """Draw the mobile objects of one traversal.
+
+    Parameters
+    ----------
+    district : the static world they move in
+    rng : numpy Generator (the traversal's own stream)
+    ego_s0, ego_direction, ego_speed : where the ego car starts (m), which way it drives
+        (+1 / -1) and its speed (m/s); its lane keeps a gap of >= 12 m around it
+    vehicle_density : vehicles per 100 m of each lane
+    parked_fraction : share of the non-persistent parking slots holding a car today
+    pedestrian_density : walking pedestrians per 100 m of each sidewalk band
+    standing_density : standing pedestrians per 100 m of each side (near walls, bushes)
+    cyclist_density : cyclists per 100 m of each bike lane
+    """
+    P = district.ring.perimeter
+    rows = []  # (category, (l, w, h), s0, offset, direction, speed, yaw_jitter, persistent)
+    names = [m[0] for m in VEHICLE_MIX]
+    shares = np.array([m[2] for m in VEHICLE_MIX])
+    shares = shares / shares.sum()
+
+    def vehicle(r):
+        return names[int(r.choice(len(names), p=shares))]
+
+    for direction in (1, -1):
+        for lane, centre in enumerate(W.LANE_CENTRES):
+            offset = -direction * centre  # right-hand traffic
+            own = direction == ego_direction and lane == 0
+            speed = ego_speed if own else float(rng.uniform(6.0, 13.0))
+            keep = (ego_s0, 12.0 + 2.5) if own else None
+            for cat, size, s in _fill_lane(rng, P, vehicle_density, 6.0, vehicle, keep):
+                rows.append((cat, size, s, offset, direction, speed, 0.0, False))
+        speed = float(rng.uniform(3.5, 6.0))
+        for cat, size, s in _fill_lane(rng, P, cyclist_density, 8.0, lambda r: "bicycle"):
+            rows.append((cat, size, s, -direction * W.BIKE_LANE, direction, speed, 0.0, False))
+    for side in (1, -1):
+        taken = set()
+        for shape, l, w, h, s, pside, jitter in district.persistent_parked:
+            if pside == side:
+                rows.append((shape, (l, w, h), s, side * W.PARKING, -side, 0.0, jitter, True))
+                taken.add(int(s // W.PARKING_SLOT))
+        for k in range(district.parking_slots):
+            if k in taken or rng.random() >= parked_fraction:
+                continue
+            cat = "other_vehicle" if rng.random() < 0.12 else "car"
+            l, w, h = object_size(cat, rng)
+            h = min(h, 2.3)  # tall vans stay under the street trees' crowns
+            s = (k + 0.5) * W.PARKING_SLOT + float(rng.uniform(-0.6, 0.6))
+            s = min(max(s, k * W.PARKING_SLOT + l / 2 + 0.2), (k + 1) * W.PARKING_SLOT - l / 2 - 0.2)
+            # cars park facing the traffic of their side; a few the other way
+            facing = -side if rng.random() < 0.9 else side
+            rows.append((cat, (l, w, h), s, side * W.PARKING, facing, 0.0, float(rng.uniform(-0.04, 0.04)), False))
+        for band, offset in enumerate(W.WALK_BANDS):
+            direction = 1 if band == 0 else -1
+            speed = float(rng.uniform(0.9, 1.6))
+            for cat, size, s in _fill_lane(rng, P, pedestrian_density, 0.8, lambda r: "pedestrian"):
+                rows.append((cat, size, s, side * offset, direction, speed, 0.0, False))
+        for cat, size, s in _fill_lane(rng, P, standing_density, 0.5, lambda r: "pedestrian"):
+            off = side * float(rng.uniform(*W.STANDING))
+            rows.append((cat, size, s, off, 1, 0.0, float(rng.uniform(-np.pi, np.pi)), False))
+    return Actors(category=[r[0] for r in rows], size=np.array([r[1] for r in rows], np.float64).reshape(-1, 3),
+                  s0=np.array([r[2] for r in rows], np.float64), offset=np.array([r[3] for r in rows], np.float64),
+                  direction=np.array([r[4] for r in rows], np.float64),
+                  speed=np.array([r[5] for r in rows], np.float64),
+                  yaw_jitter=np.array([r[6] for r in rows], np.float64),
+                  persistent=np.array([r[7] for r in rows], bool))
