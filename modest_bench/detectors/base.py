@@ -185,3 +185,30 @@ def _nms_shapely(boxes5, scores, threshold):
         if ok:
             keep.append(i)
     return np.asarray(keep, np.int64)
+
+
+def validate_prediction_dir(path, frames, *, where: str = "") -> int:
+    """Check a detector's output folder against the prediction contract for ``frames``
+    (every frame present, no extra file, well-formed lines with scores). Returns the
+    number of boxes. Raises :class:`~modest_bench.errors.ContractError` naming file/line."""
+    path = Path(path)
+    frames = list(frames)
+    try:
+        from ..evaluation import load_predictions
+    except ImportError:  # the evaluator is optional for this check; fall back to the reader
+        load_predictions = None
+    if load_predictions is not None:
+        preds = load_predictions(path, frames, strict=True)
+    else:
+        from ..kitti import read_labels
+
+        if not path.is_dir():
+            raise ContractError("prediction folder is missing", path)
+        extra = sorted({p.stem for p in path.glob("*.txt")} - set(frames))
+        if extra:
+            raise ContractError(f"{where}unknown frame {extra[0]} (not in the split)", path / f"{extra[0]}.txt")
+        preds = {f: read_labels(path / f"{f}.txt") for f in frames}
+    for fid, lab in preds.items():
+        if len(lab) and lab.score is None:
+            raise ContractError(f"{where}predictions need a 16th field (score)", path / f"{fid}.txt")
+    return sum(len(v) for v in preds.values())

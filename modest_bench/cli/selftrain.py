@@ -1,0 +1,44 @@
+"""``modest-bench selftrain``: R0 on seeds (or GT), then K rounds of pseudo-label
+self-training; resumable per round."""
+
+from __future__ import annotations
+
+import click
+
+from .options import data_option, executor_options, seed_option
+from .train import detector_options, parse_detector_options
+
+
+@click.command("selftrain")
+@data_option()
+@click.option("--seeds", type=click.Path(exists=True, file_okay=False), default=None,
+              help="R0 labels (modest-bench seeds). Required unless --supervised.")
+@detector_options
+@click.option("--rounds", type=click.IntRange(min=0), default=10, show_default=True,
+              help="Self-training rounds after R0.")
+@click.option("--work", type=click.Path(file_okay=False), required=True,
+              help="Workspace (round_XX/...); finished rounds are reused on rerun.")
+@click.option("--supervised", is_flag=True, help="Train R0 on the ground truth (upper bound).")
+@click.option("--no-pp-filter", "no_pp", is_flag=True, help="Pseudo-labels without the PP filter (ablation).")
+@click.option("--warm-start", is_flag=True, help="Fine-tune each round from the previous checkpoint.")
+@click.option("--protocol", type=click.Choice(["modest-lyft", "modest-nuscenes", "kitti"]), default=None,
+              help="Evaluation protocol (default: by the dataset's source).")
+@seed_option
+@executor_options
+def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, warm_start, protocol, seed,
+              workers, executor, ray_address):
+    """Self-train a detector; prints the R0..RK table (also in WORK/summary.md)."""
+    from ..selftrain import selftrain as run
+
+    if supervised and seeds:
+        raise click.UsageError("give either --seeds or --supervised, not both")
+    if not supervised and not seeds:
+        raise click.UsageError("--seeds is required (or --supervised to train on ground truth)")
+    res = run(data, work, seeds=seeds, detector=detector, rounds=rounds, supervised=supervised,
+              pp_filter=not no_pp, warm_start=warm_start, seed=seed,
+              detector_options=parse_detector_options(options), workers=workers, executor=executor,
+              ray_address=ray_address, protocol=protocol)
+    done = [r["round"] for r in res["rounds"] if r["skipped"]]
+    if done:
+        click.echo(f"reused finished rounds: {', '.join(f'R{r}' for r in done)}", err=True)
+    click.echo(res["summary"].read_text())
