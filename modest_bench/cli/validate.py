@@ -19,7 +19,7 @@ def validate(ctx, preds, data, split, gt_dir, frames, strict):
     from ..evaluation.loading import gt_source, load_predictions, summarize_predictions
 
     check_gt_choice(data, gt_dir, frames, ctx.get_parameter_source("split").name != "DEFAULT")
-    _, ids = gt_source(data=data, split=split, gt_dir=gt_dir, frames=frames)
+    _, ids = gt_source(data=data, split=split, gt_dir=gt_dir, frames=frames, need_labels=False)
     for p in preds:
         s = summarize_predictions(load_predictions(p, ids, strict=strict))
         scores = (f"scores {s['score_min']:.4g}..{s['score_max']:.4g}" if s["has_score"]

@@ -51,8 +51,10 @@ def _txt_ids(folder: Path) -> list[str]:
     return ids
 
 
-def gt_source(*, data=None, split="test", gt_dir=None, frames=None, gt_labels="label_2"):
-    """Resolve where GT comes from. Returns (label folder Path, frame ids list)."""
+def gt_source(*, data=None, split="test", gt_dir=None, frames=None, gt_labels="label_2",
+              need_labels=True):
+    """Resolve where GT comes from. Returns (label folder Path, frame ids list).
+    With ``need_labels=False`` (validate) a dataset without GT labels is fine."""
     if (data is None) == (gt_dir is None):
         raise ConfigError("Give exactly one of 'data' (a converted dataset) and 'gt_dir' "
                           "(a folder of KITTI label files).")
@@ -74,7 +76,7 @@ def gt_source(*, data=None, split="test", gt_dir=None, frames=None, gt_labels="l
         if not folder.is_dir():
             raise ContractError("GT folder is missing", folder)
         ids = _txt_ids(folder) if frames is None else _frame_arg(frames)
-    if not folder.is_dir():
+    if need_labels and not folder.is_dir():
         raise ContractError("GT label folder is missing", folder)
     return folder, ids
 
@@ -160,6 +162,7 @@ _NUMPY_GLOBALS = {
     ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
     ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"),
     ("_codecs", "encode"),  # protocol-2 pickles of numpy arrays carry their bytes this way
+    ("builtins", "bytes"), ("__builtin__", "bytes"),  # ... and empty ones this way
 }
 
 
@@ -201,7 +204,7 @@ def _entry_array(entry, key, n, width, path, k, fid):
         raise ContractError(f"entry {k} (frame {fid}): {key!r} has shape {a.shape}, expected {want}",
                             path)
     if not np.all(np.isfinite(a)):
-        bad = int(np.flatnonzero(~np.isfinite(a.reshape(n, -1)).any(1))[0])
+        bad = int(np.flatnonzero((~np.isfinite(a.reshape(n, -1))).any(1))[0])
         raise ContractError(f"entry {k} (frame {fid}), box {bad}: non-finite number in {key!r}", path)
     return a
 
