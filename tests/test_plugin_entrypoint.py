@@ -33,12 +33,12 @@ from modest_bench.kitti import read_labels
 class TinyDetector:
     name = "tiny"
 
-    def __init__(self, counter=None, kill_on_call=0, malformed=False, score=0.9, label=""):
+    def __init__(self, counter=None, kill_on_call=0, malformed_from=0, score=0.9, label=""):
         self.counter, self.kill_on_call = counter, kill_on_call
-        self.malformed, self.score, self.label = malformed, score, label
+        self.malformed_from, self.score, self.label = malformed_from, score, label
 
     def config(self):
-        return {"score": self.score, "malformed": self.malformed, "label": self.label}
+        return {"score": self.score, "malformed_from": self.malformed_from, "label": self.label}
 
     def train(self, data, split, labels_dir, workdir, seed, init_checkpoint=None):
         n = 0
@@ -59,10 +59,10 @@ class TinyDetector:
         return ck
 
     def predict(self, data, split, checkpoint, out_dir):
-        json.loads(Path(checkpoint).read_text())
+        call = json.loads(Path(checkpoint).read_text())["call"]
         ds = Dataset(data)
         frames = ds.split(split)
-        if self.malformed:
+        if self.malformed_from and call >= self.malformed_from:
             out = Path(out_dir)
             out.mkdir(parents=True, exist_ok=True)
             for f in frames:

@@ -1,0 +1,209 @@
+"""Self-training: the workspace, resume after a real kill, invalidation by changed inputs,
+bad inputs naming the round, and one real run with the bev detector."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from modest_bench.cli import cli
+from modest_bench.errors import ConfigError, ContractError, DataError, WorkError
+from modest_bench.kitti import read_labels
+from modest_bench.selftrain import selftrain
+
+from test_detector_scene import build_scene_data
+from test_plugin_entrypoint import make_plugin
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return build_scene_data(tmp_path_factory.mktemp("scene") / "data", n_train=6, n_test=4, seed=2)
+
+
+@pytest.fixture()
+def plugin(tmp_path, monkeypatch):
+    root = make_plugin(tmp_path / "site")
+    monkeypatch.syspath_prepend(str(root))
+    yield root
+    sys.modules.pop("mb_tiny_plugin", None)
+
+
+@pytest.fixture()
+def seeds(scene, tmp_path):
+    """Seed labels: GT with the sizes jittered, type Dynamic (a copy the test may edit)."""
+    out = tmp_path / "seeds"
+    out.mkdir()
+    rng = np.random.default_rng(0)
+    for f in (scene / "ImageSets" / "train.txt").read_text().split():
+        lab = read_labels(scene / "training" / "label_2" / f"{f}.txt").with_type("Dynamic")
+        lab.dims = lab.dims * rng.uniform(0.9, 1.1, lab.dims.shape)
+        from modest_bench.kitti import write_labels
+
+        write_labels(out / f"{f}.txt", lab)
+    return out
+
+
+def _count(path: Path) -> int:
+    return int(path.read_text()) if path.exists() else 0
+
+
+def _run(scene, work, seeds, counter, **kw):
+    opts = {"counter": str(counter), **kw.pop("detector_options", {})}
+    return selftrain(scene, work, seeds=seeds, detector="tiny", rounds=kw.pop("rounds", 2), pp_filter=False,
+                     detector_options=opts, workers=1, progress=False, **kw)
+
+
+def test_workspace_resume_and_invalidation(plugin, scene, seeds, tmp_path):
+    work, n = tmp_path / "work", tmp_path / "count"
+    res = _run(scene, work, seeds, n)
+    assert _count(n) == 3 and [r["skipped"] for r in res["rounds"]] == [False] * 3
+    for r in range(3):
+        rd = work / f"round_{r:02d}"
+        for p in ("labels", "model", "pred_train", "pred_test", "eval.json", "DONE"):
+            assert (rd / p).exists(), (r, p)
+        done = json.loads((rd / "DONE").read_text())
+        assert set(done["inputs"]) >= {"source", "data", "detector", "seed"}
+        ev = json.loads((rd / "eval.json").read_text())
+        assert "ap_bev_r40" in ev["methods"][f"R{r}"]
+    # R0 trains on a copy of the seeds; R1 on R0's filtered predictions (the tiny oracle
+    # predicts GT, so R1's labels are GT boxes)
+    f0 = sorted((work / "round_00" / "labels").iterdir())[0]
+    assert f0.read_bytes() == (seeds / f0.name).read_bytes()
+    r1 = read_labels(work / "round_01" / "labels" / f0.name)
+    gt = read_labels(scene / "training" / "label_2" / f0.name)
+    assert len(r1) and np.allclose(np.sort(r1.loc[:, 2]), np.sort(gt.loc[:, 2]))
+    summary = (work / "summary.md").read_text()
+    assert all(f"| R{r} |" in summary for r in range(3)) and "0-80 m" in summary
+    assert (work / "ap_vs_round.png").stat().st_size > 1000
+
+    # nothing changed: nothing recomputed
+    done0 = (work / "round_00" / "DONE").read_bytes()
+    res = _run(scene, work, seeds, n)
+    assert _count(n) == 3 and all(r["skipped"] for r in res["rounds"])
+    assert (work / "round_00" / "DONE").read_bytes() == done0
+    # one more round: only R3 runs
+    _run(scene, work, seeds, n, rounds=3)
+    assert _count(n) == 4
+    # a changed seed file invalidates R0 and so every later round
+    first = sorted(seeds.iterdir())[0]
+    first.write_text(first.read_text().splitlines()[0] + "\n" if first.read_text() else "")
+    res = _run(scene, work, seeds, n, rounds=3)
+    assert _count(n) == 8 and not any(r["skipped"] for r in res["rounds"])
+    # a changed detector option, too
+    _run(scene, work, seeds, n, rounds=3, detector_options={"score": 0.8})
+    assert _count(n) == 12
+    # a changed seed of the detector, too
+    _run(scene, work, seeds, n, rounds=3, detector_options={"score": 0.8}, seed=1)
+    assert _count(n) == 16
+    # an output deleted by hand is recomputed (with the rounds after it)
+    import shutil
+
+    shutil.rmtree(work / "round_02" / "pred_test")
+    res = _run(scene, work, seeds, n, rounds=3, detector_options={"score": 0.8}, seed=1)
+    assert _count(n) == 18 and [r["skipped"] for r in res["rounds"]] == [True, True, False, False]
+
+
+def _cli(args, env):
+    return subprocess.run([sys.executable, "-c", "from modest_bench.cli import main; main()", *args],
+                          capture_output=True, text=True, env=env)
+
+
+def test_killed_run_resumes_at_the_unfinished_round(plugin, scene, seeds, tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(plugin) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    work, n = tmp_path / "work", tmp_path / "count"
+    base = ["selftrain", "--data", str(scene), "--seeds", str(seeds), "--detector", "tiny", "--rounds", "2",
+            "--work", str(work), "--no-pp-filter", "--workers", "1", "-o", f"counter={n}"]
+    # SIGKILL inside R1's training (the 2nd train call)
+    p = _cli(base + ["-o", "kill_on_call=2"], env)
+    assert p.returncode == -9, p.stderr
+    assert (work / "round_00" / "DONE").is_file() and not (work / "round_01" / "DONE").exists()
+    assert _count(n) == 1
+    done0 = (work / "round_00" / "DONE").read_bytes()
+    # kill_on_call is not part of the detector config, so R0 stays valid
+    p = _cli(base, env)
+    assert p.returncode == 0, p.stderr
+    assert _count(n) == 3  # R1 and R2 only; R0 was not retrained
+    assert (work / "round_00" / "DONE").read_bytes() == done0
+    assert "reused finished rounds: R0" in p.stderr
+    assert "| R2 |" in p.stdout
+
+
+def test_malformed_predictions_name_the_round_and_keep_finished_ones(plugin, scene, seeds, tmp_path):
+    work, n = tmp_path / "work", tmp_path / "count"
+    with pytest.raises(WorkError, match=r"round 01 \(predict train\): detector 'tiny' wrote malformed "
+                                        r"predictions: .*round_01.*\.txt:1: non-finite number"):
+        _run(scene, work, seeds, n, detector_options={"malformed_from": 2})
+    assert (work / "round_00" / "DONE").is_file() and not (work / "round_01" / "DONE").exists()
+    assert (work / "summary.md").is_file() and "| R0 |" in (work / "summary.md").read_text()
+
+
+def test_pp_filter_without_pp_scores_names_the_round(plugin, scene, seeds, tmp_path):
+    work = tmp_path / "work"
+    with pytest.raises(DataError, match=r"round 01 \(labels\)"):
+        selftrain(scene, work, seeds=seeds, detector="tiny", rounds=1, pp_filter=True, workers=1, progress=False)
+    assert (work / "round_00" / "DONE").is_file()
+
+
+def test_bad_inputs(plugin, scene, seeds, tmp_path):
+    with pytest.raises(ConfigError, match="seed labels are missing"):
+        selftrain(scene, tmp_path / "w", detector="tiny")
+    with pytest.raises(ConfigError, match="not both"):
+        selftrain(scene, tmp_path / "w", seeds=seeds, supervised=True, detector="tiny")
+    with pytest.raises(ConfigError, match="unknown detector 'nope'"):
+        selftrain(scene, tmp_path / "w", seeds=seeds, detector="nope")
+    with pytest.raises(ConfigError, match="'rounds' parameter"):
+        selftrain(scene, tmp_path / "w", seeds=seeds, detector="tiny", rounds=-1)
+    (seeds / "000003.txt").unlink()
+    with pytest.raises(ContractError, match=r"round 00 \(labels\): .*000003\.txt: frame 000003: label file is missing"):
+        selftrain(scene, tmp_path / "w", seeds=seeds, detector="tiny")
+    assert not (tmp_path / "w" / "round_00").exists()
+    with pytest.raises(ContractError, match=r"round 00 \(labels\): .*nowhere: seed label folder is missing"):
+        selftrain(scene, tmp_path / "w", seeds=tmp_path / "nowhere", detector="tiny")
+
+
+def test_cli_bad_inputs_exit_2(scene, seeds, tmp_path):
+    runner = CliRunner()
+    base = ["selftrain", "--data", str(scene), "--work", str(tmp_path / "w")]
+    for extra, msg in ((["--seeds", str(seeds), "--supervised"], "not both"),
+                       ([], "--seeds is required"),
+                       (["--seeds", str(tmp_path / "nowhere")], "does not exist"),
+                       (["--seeds", str(seeds), "--rounds", "-1"], "-1")):
+        r = runner.invoke(cli, base + extra)
+        assert r.exit_code == 2 and msg in r.output, (extra, r.output)
+    env = dict(os.environ)
+    p = _cli(base + ["--seeds", str(seeds), "--detector", "nope"], env)
+    assert p.returncode == 2 and "unknown detector 'nope'" in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "w" / "round_00").exists()
+
+
+def test_supervised_and_warm_start(plugin, scene, tmp_path):
+    work, n = tmp_path / "work", tmp_path / "count"
+    selftrain(scene, work, supervised=True, detector="tiny", rounds=1, pp_filter=False, warm_start=True,
+              detector_options={"counter": str(n)}, workers=1, progress=False)
+    for f in (work / "round_00" / "labels").iterdir():
+        assert f.read_bytes() == (scene / "training" / "label_2" / f.name).read_bytes()
+    ck0 = json.loads((work / "round_00" / "model" / "tiny.json").read_text())
+    ck1 = json.loads((work / "round_01" / "model" / "tiny.json").read_text())
+    assert ck0["init"] is None and Path(ck1["init"]).resolve() == (work / "round_00" / "model" / "tiny.json").resolve()
+
+
+def test_selftrain_with_bev(scene, seeds, tmp_path):
+    pytest.importorskip("torch")
+    opts = {"widths": [8, 8, 16], "epochs": 2, "batch_size": 3, "progress": False}
+    res = selftrain(scene, tmp_path / "w", seeds=seeds, detector="bev", rounds=1, pp_filter=False,
+                    detector_options=opts, workers=1, progress=False)
+    assert [r["round"] for r in res["rounds"]] == [0, 1]
+    assert (tmp_path / "w" / "round_01" / "model" / "bev.pt").is_file()
+    # R1's labels are a filtered subset of R0's train predictions (bit-exact boxes)
+    for f in (tmp_path / "w" / "round_01" / "labels").iterdir():
+        pred = read_labels(tmp_path / "w" / "round_00" / "pred_train" / f.name)
+        lab = read_labels(f)
+        rows = {tuple(np.r_[pred.loc[i], pred.dims[i], pred.ry[i]]) for i in range(len(pred))}
+        assert all(tuple(np.r_[lab.loc[i], lab.dims[i], lab.ry[i]]) in rows for i in range(len(lab)))
