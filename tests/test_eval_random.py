@@ -44,3 +44,18 @@ def test_many_gt_frames_reach_forty_thresholds():
     fast, curves = score_split(build_split(frames, gt, pred, proto.classes), proto)
     assert len(curves["bev"]["0.25"]["0-80"]["thresholds"]) > 20
     assert_close(fast, slow_evaluate(gt, pred, frames, proto), path="41 points")
+
+
+def test_frame_blocks_equal_pairwise_ious():
+    import numpy as np
+
+    from modest_bench.iou import camera_ious
+    from modest_bench.evaluation.scoring import build_split
+
+    gt, pred, frames = random_world(5, n_frames=15)
+    split = build_split(frames, gt, pred, ("Car", "Truck", "Pedestrian", "Cyclist"))
+    for f, fid in enumerate(frames):
+        bev, d3 = camera_ious(gt[fid].boxes_camera(), pred[fid].boxes_camera())
+        lo, hi = split.blk_off[f], split.blk_off[f + 1]
+        np.testing.assert_allclose(split.bev[lo:hi], bev.reshape(-1), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(split.d3[lo:hi], d3.reshape(-1), rtol=0, atol=1e-12)

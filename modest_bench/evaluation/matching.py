@@ -138,13 +138,14 @@ def score_thresholds(scores, n_gt, n_sample_pts=41):
 
 @njit(cache=True)
 def match_at_threshold(thresh, cand_ptr, cand_det, cand_iou, dt_score, gt_flag, dt_flag,
-                       assigned, stamp, gt_tp):
+                       assigned, stamp, gt_tp, n_active_valid):
     """One threshold pass (highest IoU). ``assigned`` (D,) int64 holds the stamp of the
     pass that assigned a detection (no reset between passes); ``gt_tp`` (G,) bool is
-    written: GT g is a true positive. Returns (tp, fp, fn)."""
+    written: GT g is a true positive. ``n_active_valid``: number of non-ignored
+    detections scoring >= thresh. Returns (tp, fp, fn)."""
     tp = 0
     fn = 0
-    fp = 0
+    taken_valid = 0
     n_gt = gt_flag.shape[0]
     for g in range(n_gt):
         gt_tp[g] = False
@@ -168,16 +169,15 @@ def match_at_threshold(thresh, cand_ptr, cand_det, cand_iou, dt_score, gt_flag, 
         if best < 0:
             if gt_flag[g] == 0:
                 fn += 1
-        elif gt_flag[g] == 1 or dt_flag[best] == 1:
-            assigned[best] = stamp
-        else:
-            tp += 1
-            gt_tp[g] = True
-            assigned[best] = stamp
-    for d in range(dt_flag.shape[0]):
-        if dt_flag[d] == 0 and assigned[d] != stamp and dt_score[d] >= thresh:
-            fp += 1
-    return tp, fp, fn
+            continue
+        assigned[best] = stamp
+        if dt_flag[best] == 0:
+            taken_valid += 1
+            if gt_flag[g] == 0:
+                tp += 1
+                gt_tp[g] = True
+    # false positives: active valid detections left unassigned
+    return tp, n_active_valid - taken_valid, fn
 
 
 @njit(cache=True)
@@ -186,9 +186,11 @@ def pr_counts(thresholds, cand_ptr, cand_det, cand_iou, dt_score, gt_flag, dt_fl
     out = np.zeros((thresholds.shape[0], 3), np.int64)
     assigned = np.full(dt_flag.shape[0], -1, np.int64)
     gt_tp = np.zeros(gt_flag.shape[0], np.bool_)
+    valid_scores = np.sort(dt_score[dt_flag == 0])
     for k in range(thresholds.shape[0]):
+        n_active = valid_scores.shape[0] - np.searchsorted(valid_scores, thresholds[k], side="left")
         tp, fp, fn = match_at_threshold(thresholds[k], cand_ptr, cand_det, cand_iou, dt_score,
-                                        gt_flag, dt_flag, assigned, k, gt_tp)
+                                        gt_flag, dt_flag, assigned, k, gt_tp, n_active)
         out[k, 0] = tp
         out[k, 1] = fp
         out[k, 2] = fn
@@ -201,7 +203,7 @@ def matched_at_lowest_score(cand_ptr, cand_det, cand_iou, dt_score, gt_flag, dt_
     assigned = np.full(len(dt_flag), -1, np.int64)
     gt_tp = np.zeros(len(gt_flag), np.bool_)
     match_at_threshold(-np.inf, cand_ptr, cand_det, cand_iou, dt_score, gt_flag, dt_flag,
-                       assigned, 0, gt_tp)
+                       assigned, 0, gt_tp, int((dt_flag == 0).sum()))
     return gt_tp
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from ..iou import camera_iou_pair
+from ..iou import _bev_inter, _iou_from_inter, camera_to_bev
 from ..kitti import Labels
 from . import matching
 from .protocol import Protocol, iou_label, range_label
@@ -21,21 +21,13 @@ METRICS = ("bev", "3d")
 
 
 @njit(cache=True)
-def frame_iou_blocks(gt, gt_off, dt, dt_off):
-    """Per-frame GT x detection IoU blocks of camera boxes (OpenPCDet annos layout).
-
-    gt : (G, 7), dt : (D, 7) float64 ``x y z l h w ry``; gt_off, dt_off (F + 1,) int64.
-    Returns (blk_off (F + 1,) int64, bev (B,) float64, d3 (B,) float64), frame f's
-    block GT-major at ``blk_off[f]``.
-    """
+def _frame_iou_kernel(gt, gt_bev, gt_rad, gt_off, dt, dt_bev, dt_rad, dt_off):
     n_frames = gt_off.shape[0] - 1
     blk_off = np.zeros(n_frames + 1, np.int64)
     for f in range(n_frames):
         blk_off[f + 1] = blk_off[f] + (gt_off[f + 1] - gt_off[f]) * (dt_off[f + 1] - dt_off[f])
     bev = np.zeros(blk_off[n_frames])
     d3 = np.zeros(blk_off[n_frames])
-    ba = np.empty(5)
-    bb = np.empty(5)
     ca = np.empty((4, 2))
     cb = np.empty((4, 2))
     buf_a = np.empty((16, 2))
@@ -45,9 +37,43 @@ def frame_iou_blocks(gt, gt_off, dt, dt_off):
         for gi in range(gt_off[f + 1] - gt_off[f]):
             g = gt_off[f] + gi
             for dj in range(nd):
+                d = dt_off[f] + dj
+                # most pairs of a frame are far apart: reject them before any polygon work
+                dx = gt_bev[g, 0] - dt_bev[d, 0]
+                dz = gt_bev[g, 1] - dt_bev[d, 1]
+                r = gt_rad[g] + dt_rad[d]
+                if dx * dx + dz * dz > r * r:
+                    continue
+                inter = _bev_inter(gt_bev[g], dt_bev[d], ca, cb, buf_a, buf_b)
+                if inter <= 0.0:
+                    continue
                 k = blk_off[f] + gi * nd + dj
-                bev[k], d3[k] = camera_iou_pair(gt[g], dt[dt_off[f] + dj], ba, bb, ca, cb, buf_a, buf_b)
+                area_g = gt_bev[g, 2] * gt_bev[g, 3]
+                area_d = dt_bev[d, 2] * dt_bev[d, 3]
+                bev[k] = _iou_from_inter(inter, area_g, area_d)
+                # camera y points down and y is the bottom: a box spans [y - h, y]
+                dy = min(gt[g, 1], dt[d, 1]) - max(gt[g, 1] - gt[g, 4], dt[d, 1] - dt[d, 4])
+                if dy > 0.0:
+                    d3[k] = _iou_from_inter(inter * dy, area_g * gt[g, 4], area_d * dt[d, 4])
     return blk_off, bev, d3
+
+
+def frame_iou_blocks(gt, gt_off, dt, dt_off):
+    """Per-frame GT x detection IoU blocks of camera boxes (OpenPCDet annos layout).
+
+    gt : (G, 7), dt : (D, 7) float64 ``x y z l h w ry``; gt_off, dt_off (F + 1,) int64.
+    Returns (blk_off (F + 1,) int64, bev (B,) float64, d3 (B,) float64), frame f's
+    block GT-major at ``blk_off[f]``. Same numbers as :func:`modest_bench.iou.camera_ious`
+    frame by frame.
+    """
+    gt = np.ascontiguousarray(gt, np.float64).reshape(-1, 7)
+    dt = np.ascontiguousarray(dt, np.float64).reshape(-1, 7)
+    gt_bev = np.ascontiguousarray(camera_to_bev(gt))
+    dt_bev = np.ascontiguousarray(camera_to_bev(dt))
+    gt_rad = 0.5 * np.hypot(gt_bev[:, 2], gt_bev[:, 3])
+    dt_rad = 0.5 * np.hypot(dt_bev[:, 2], dt_bev[:, 3])
+    return _frame_iou_kernel(gt, gt_bev, gt_rad, np.asarray(gt_off, np.int64), dt, dt_bev, dt_rad,
+                             np.asarray(dt_off, np.int64))
 
 
 @dataclass
