@@ -13,7 +13,8 @@ dropping zeros would cut the most similar pairs apart.
 
 The reference builds the directed K-NN relation as a boolean sparse matrix and keeps
 the entries that its transpose also has; the fast path does the mutual check and the
-CSR assembly in one numba pass. Both take neighbours from ``scipy.spatial.cKDTree``.
+CSR assembly in one numba pass, scanning q's distance-sorted neighbour row for p only
+up to p's distance. Both take neighbours from ``scipy.spatial.cKDTree``.
 """
 
 from __future__ import annotations
@@ -103,61 +104,77 @@ def mutual_knn_graph_reference(points, tau=None, k: int = K, radius: float = RAD
 
 @njit(cache=True)
 def _mutual_csr(pts, tau, dist, idx, k, radius, use_pp):
+    """CSR (data, indices, indptr) of the mutual K-NN graph from a radius-bounded K-NN
+    query (rows sorted by distance, ``n`` marking "no more within the bound").
+    Columns come out in distance order; the caller sorts them."""
     n = idx.shape[0]
     kk = idx.shape[1]
-    # sorted directed neighbour lists, k per point at most
-    nbr = np.full((n, k), -1, np.int64)
-    cnt = np.zeros(n, np.int64)
+    # distance of each point's K-th nearest other point (inf when fewer within the bound):
+    # p is among q's K nearest iff d(p, q) < kth[q], up to ties at kth[q] itself
+    kth = np.full(n, np.inf)
+    for q in range(n):
+        seen = 0
+        for j in range(kk):
+            r = idx[q, j]
+            if r == q:
+                continue
+            if r >= n:
+                break
+            seen += 1
+            if seen == k:
+                kth[q] = dist[q, j]
+                break
+    cols = np.empty(n * k, np.int32)
+    deg = np.zeros(n + 1, np.int64)
+    e = 0
     for p in range(n):
         taken = 0  # non-self neighbours seen: the K nearest, whatever their distance
-        m = 0  # of which within the radius
         for j in range(kk):
             q = idx[p, j]
             if q == p:
                 continue
-            if taken == k or q >= n:  # cKDTree marks "nothing more within the bound" by n
+            if taken == k or q >= n:
                 break
             taken += 1
-            if dist[p, j] < radius:
-                nbr[p, m] = q
-                m += 1
-        nbr[p, :m].sort()
-        cnt[p] = m
-    keep = np.zeros((n, k), np.bool_)
-    deg = np.zeros(n + 1, np.int64)
-    for p in range(n):
-        for j in range(cnt[p]):
-            q = nbr[p, j]
-            # binary search p in q's sorted list
-            lo, hi = 0, cnt[q]
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if nbr[q, mid] < p:
-                    lo = mid + 1
-                else:
-                    hi = mid
-            if lo < cnt[q] and nbr[q, lo] == p:
-                keep[p, j] = True
+            dpq = dist[p, j]
+            if not dpq < radius:
+                break  # sorted: every later neighbour is at least as far
+            if dpq < kth[q] - 1e-9:
+                cols[e] = q
+                e += 1
                 deg[p + 1] += 1
+                continue
+            if dpq > kth[q] + 1e-9:
+                continue
+            # a near-tie with q's K-th distance: look p up in q's row. The row is sorted,
+            # and p sits at distance dpq from q, so the scan can stop past dpq
+            seen = 0
+            for j2 in range(kk):
+                r = idx[q, j2]
+                if r == q:
+                    continue
+                if seen == k or r >= n or dist[q, j2] > dpq + 1e-9:
+                    break
+                seen += 1
+                if r == p:
+                    cols[e] = q
+                    e += 1
+                    deg[p + 1] += 1
+                    break
     for p in range(n):
         deg[p + 1] += deg[p]
-    indices = np.empty(deg[n], np.int32)
-    data = np.empty(deg[n], np.float64)
-    e = 0
+    data = np.empty(e, np.float64)
     for p in range(n):
-        for j in range(cnt[p]):
-            if keep[p, j]:
-                q = nbr[p, j]
-                indices[e] = q
-                if use_pp:
-                    data[e] = abs(tau[p] - tau[q])
-                else:
-                    dx = pts[p, 0] - pts[q, 0]
-                    dy = pts[p, 1] - pts[q, 1]
-                    dz = pts[p, 2] - pts[q, 2]
-                    data[e] = np.sqrt(dx * dx + dy * dy + dz * dz)
-                e += 1
-    return data, indices, deg.astype(np.int32)
+        for m in range(deg[p], deg[p + 1]):
+            q = cols[m]
+            if use_pp:
+                data[m] = abs(tau[p] - tau[q])
+            else:
+                dx = pts[p, 0] - pts[q, 0]
+                dy = pts[p, 1] - pts[q, 1]
+                dz = pts[p, 2] - pts[q, 2]
+                data[m] = np.sqrt(dx * dx + dy * dy + dz * dz)
+    return data, cols[:e].copy(), deg.astype(np.int32)
 
 
 def mutual_knn_graph(points, tau=None, k: int = K, radius: float = RADIUS, weight: str = "pp",
@@ -179,4 +196,6 @@ def mutual_knn_graph(points, tau=None, k: int = K, radius: float = RADIUS, weigh
     dist = np.ascontiguousarray(dist.reshape(n, kk))
     idx = np.ascontiguousarray(idx.reshape(n, kk), dtype=np.int64)
     data, indices, indptr = _mutual_csr(pts, tau, dist, idx, int(k), float(radius), weight == "pp")
-    return sp.csr_matrix((data, indices, indptr), shape=(n, n))
+    out = sp.csr_matrix((data, indices, indptr), shape=(n, n))
+    out.sort_indices()  # canonical column order, as the reference (keeps stored zeros)
+    return out
