@@ -7,7 +7,7 @@ from pathlib import Path
 
 from .. import __version__
 from ..errors import ConfigError
-from .loading import gt_source, load_ground_truth, load_predictions
+from .loading import check_score_consistency, gt_source, load_ground_truth, load_predictions
 from .protocol import Protocol, get_protocol, range_label
 from .scoring import build_split, range_flags, score_split
 
@@ -63,6 +63,7 @@ def evaluate(preds: Mapping, *, data=None, split: str = "test", gt_dir=None, fra
             if missing:
                 raise ConfigError(f"prediction set {name!r} has no entry for frame {missing[0]}")
             loaded[name] = (None, {f: src[f] for f in ids})
+            check_score_consistency(loaded[name][1], lambda fid, n=name: f"prediction set {n!r}, frame {fid}")
         else:
             loaded[name] = (str(Path(src)), load_predictions(src, ids, strict=strict))
     result = {

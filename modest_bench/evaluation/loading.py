@@ -143,11 +143,11 @@ def _load_folder(folder: Path, frames, strict: bool) -> dict[str, Labels]:
                             + (f" ({len(missing) - 1} more missing)" if len(missing) > 1 else ""),
                             folder / f"{missing[0]}.txt")
     out = {fid: read_prediction_file(folder / f"{fid}.txt", strict) for fid in frames}
-    _check_score_consistency(out, lambda fid: folder / f"{fid}.txt")
+    check_score_consistency(out, lambda fid: folder / f"{fid}.txt")
     return out
 
 
-def _check_score_consistency(preds: dict, where):
+def check_score_consistency(preds: dict, where):
     with_s = [f for f, lab in preds.items() if len(lab) and lab.score is not None]
     without = [f for f, lab in preds.items() if len(lab) and lab.score is None]
     if with_s and without:

@@ -13,7 +13,6 @@ import numpy as np
 from numba import njit
 
 from ..iou import _bev_inter, _iou_from_inter, camera_to_bev
-from ..kitti import Labels
 from . import matching
 from .protocol import Protocol, iou_label, range_label
 
@@ -210,7 +209,3 @@ def score_split(split: SplitBoxes, protocol: Protocol) -> tuple[dict, dict]:
             if m == "bev":
                 summary["label_quality_bev"][key] = lq
     return summary, curves
-
-
-def empty_labels_like(with_score: bool) -> Labels:
-    return Labels.empty(with_score=with_score)

@@ -7,7 +7,7 @@ one layout: ``ap`` cells are ``AP_BEV / AP_3D``, ``label_quality`` cells
 
 from __future__ import annotations
 
-#: table kind -> (title template, cell fields, per-method getter)
+#: table kind -> (title template, result fields shown in a cell)
 SUMMARY_FIELDS = {
     "ap": ("AP_BEV / AP_3D @ IoU = {iou} ({interp})", ("ap_bev_{interp}", "ap_3d_{interp}")),
     "label_quality": ("Precision / Recall @ BEV IoU = {iou}", ("precision", "recall")),
