@@ -125,10 +125,11 @@ def test_data_split_and_result_pkl_give_the_same_numbers(world, tmp_path, capsys
     b = evaluate({"txt": world["root"] / "det_a"}, gt_dir=world["root"] / "gt")
     # result.pkl holds float32 boxes: tiny IoU differences only
     assert_close(a["methods"]["pkl"], {k: v for k, v in b["methods"]["txt"].items()
-                                       if k.startswith(("ap_", "max_recall"))}, tol=0.5)
+                                       if k.startswith(("ap_", "max_recall"))}, tol=0.01)
     code, stdout, err = run_cli(["eval", pkl, "--data", world["data"], "--split", "test"], capsys)
     assert code == 0, err
-    assert "| tmp" not in stdout and "result" not in stdout.split("\n")[0]
+    # a result.pkl is named after its folder (OpenPCDet writes .../epoch_N/result.pkl)
+    assert f"| {pkl.parent.name} |" in stdout
 
 
 def test_frames_subset_and_soft_mode(world, tmp_path, capsys):
