@@ -119,9 +119,12 @@ def quaternion_matrix(q) -> np.ndarray:
 def world_boxes_to_lidar(centre, wlh, rotation, pose) -> np.ndarray:
     """World boxes (SDK: centre, size w l h, quaternion) -> LiDAR boxes (N, 7) x y z l w h yaw.
 
-    The centre is transformed exactly; yaw is the box's heading seen in the LiDAR frame
-    (exact when the ego is level; a tilted ego makes the box's pitch and roll, which a
-    KITTI box cannot hold, drop out).
+    The centre is transformed exactly. A world box turns only about the vertical, but
+    the converted frame has the ego's axes, which pitch and roll with the road, so no
+    yaw-only box in it is exactly the world box; the yaw chosen is the direction of the
+    LiDAR x-y plane whose world image heads exactly along the world yaw. Then mapping
+    the box back (``pose`` applied to its heading ``(cos yaw, sin yaw, 0)``) returns the
+    world yaw exactly, and the heading error inside the tilted frame is of second order.
     """
     centre = np.asarray(centre, np.float64).reshape(-1, 3)
     n = len(centre)
@@ -130,7 +133,11 @@ def world_boxes_to_lidar(centre, wlh, rotation, pose) -> np.ndarray:
     rot, t = pose[:3, :3], pose[:3, 3]
     local = (centre - t) @ rot  # R^T (c - t) for every row
     heading = np.array([quaternion_matrix(q)[:, 0] for q in np.asarray(rotation).reshape(-1, 4)])
-    h = heading @ rot
+    yaw_w = np.arctan2(heading[:, 1], heading[:, 0])
+    up = rot[:, 2]  # the LiDAR z axis in world
+    c, s = np.cos(yaw_w), np.sin(yaw_w)
+    v = np.column_stack([c, s, -(up[0] * c + up[1] * s) / up[2]])  # in the LiDAR x-y plane
+    h = v @ rot
     yaw = np.arctan2(h[:, 1], h[:, 0])
     wlh = np.asarray(wlh, np.float64).reshape(-1, 3)
     return np.column_stack([local, wlh[:, 1], wlh[:, 0], wlh[:, 2], yaw])

@@ -69,7 +69,8 @@ def split_sequences(values: dict, cutoff=1700.0, *, axis: str = "y",
         position). Frame counts weigh the automatic cutoff.
     cutoff : float or "auto"
         Metres. ``"auto"`` picks the cutoff whose test share of the kept frames is
-        closest to ``test_share`` (ties: fewer dropped frames, then the lower cutoff).
+        closest to ``test_share`` (ties: fewer dropped frames, then the lower cutoff);
+        it is the midpoint of a gap between sequence extremes.
     axis : {"x", "y"}
         Only recorded in the result; ``values`` already hold that coordinate.
     test_share : float in (0, 1), required with ``cutoff="auto"``
@@ -106,10 +107,11 @@ def split_sequences(values: dict, cutoff=1700.0, *, axis: str = "y",
 
 
 def _auto_cutoff(lo, hi, count, share) -> float:
-    # The test set only changes at a sequence's minimum, and for a given test set the
-    # largest cutoff (the next minimum) keeps the most train sequences: so the minima are
-    # the only candidates worth scoring.
-    cand = np.unique(lo)
+    # Both sets are constant between consecutive breakpoints (sequence minima and
+    # maxima); one candidate a gap, its midpoint, so the reported cutoff is not a frame's
+    # own coordinate. Sizes are tiny (one per sequence), so a dense scoring is fine.
+    b = np.unique(np.concatenate([lo, hi]))
+    cand = (b[:-1] + b[1:]) / 2
     test = (lo[None, :] >= cand[:, None]) @ count
     train = (hi[None, :] < cand[:, None]) @ count
     kept = train + test
