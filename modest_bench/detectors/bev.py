@@ -102,7 +102,7 @@ class BEVDetector:
     name = "bev"
 
     def __init__(self, epochs: int = 14, batch_size: int = 4, lr: float = 3e-3, weight_decay: float = 1e-4,
-                 cell: float = 0.5, stride: int = 2, x_range=(0.0, 80.0), y_range=(-40.0, 40.0),
+                 cell: float = 0.5, stride: int = 2, x_range=(0.0, 84.0), y_range=(-48.0, 48.0),
                  z_range=(-3.0, 1.0), z_slices: int = 4, widths=(24, 32, 64), threads: int = 2,
                  augment: bool = True, rot_range: float = math.pi / 12, scale_range=(0.95, 1.05),
                  score_threshold: float = 0.05, nms_iou: float = 0.1, max_objects: int = 100,
