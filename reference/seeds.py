@@ -323,7 +323,7 @@ def _prepare_out(out: Path, identity: dict, overwrite: bool) -> dict:
 
 def generate_seeds(data, out, variant: str = "modest", split: str = "train", workers: int | None = None,
                    executor: str = "local", ray_address: str | None = None, overwrite: bool = False,
-                   seed: int = 0, progress: bool = True, fast: bool = True, **params) -> Path:
+                   seed: int = 0, progress: bool = True, fast: bool = True, frames=None, **params) -> Path:
     """Seed labels for every frame of a split (see the module docstring for the layout).
 
     Parameters
@@ -342,6 +342,10 @@ def generate_seeds(data, out, variant: str = "modest", split: str = "train", wor
         tqdm progress bar.
     fast : bool
         numba kernels (True) or the references (same output, slower).
+    frames : list of str, optional
+        Only these frames of the split (e.g. the frames that have PP scores, to compare
+        the two variants on the same frames). Label files do not depend on which other
+        frames were asked for, so this is not part of the manifest's identity.
     **params
         Any :class:`SeedParams` field. ``ground_z_max`` defaults to -1.3 m for a
         nuScenes dataset (``meta.json`` source) and -1.5 m otherwise.
@@ -363,7 +367,15 @@ def generate_seeds(data, out, variant: str = "modest", split: str = "train", wor
         source = str(ds.meta.get("source", "")).lower()
         params["ground_z_max"] = ground.Z_MAX_NUSCENES if "nuscenes" in source else ground.Z_MAX_LYFT
     p = SeedParams.for_variant(variant, seed=seed, **params)
-    frames = ds.split(split)
+    split_ids = ds.split(split)
+    if frames is None:
+        frames = split_ids
+    else:
+        frames = list(frames)
+        unknown = sorted(set(frames) - set(split_ids))
+        if unknown:
+            raise ConfigError(f"frame {unknown[0]} is not in split '{split}' of {ds.root}"
+                              + (f" ({len(unknown) - 1} more)" if len(unknown) > 1 else ""))
     pp_hash, pp_skipped = None, {}
     if p.needs_pp:
         pp = _pp_manifest(ds)
