@@ -9,6 +9,7 @@ import pickle
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from ..dataset import Dataset
 from ..errors import ConfigError, ContractError
@@ -97,7 +98,12 @@ def load_ground_truth(folder, frames, classes) -> dict[str, Labels]:
     """GT of the pooled classes for each frame; a missing file is an error."""
     folder = Path(folder)
     keep = set(classes)
-    return {fid: read_labels(folder / f"{fid}.txt", types=keep) for fid in frames}
+    return {fid: read_labels(folder / f"{fid}.txt", types=keep) for fid in _progress(frames, "reading GT")}
+
+
+def _progress(frames, desc):
+    # disable=None: a bar on a terminal only, never in logs or captured output
+    return tqdm(frames, desc=desc, unit="frame", disable=None, leave=False, dynamic_ncols=True)
 
 
 # ----------------------------------------------------------------------------- predictions
@@ -142,7 +148,8 @@ def _load_folder(folder: Path, frames, strict: bool) -> dict[str, Labels]:
         raise ContractError(f"missing frame {missing[0]}"
                             + (f" ({len(missing) - 1} more missing)" if len(missing) > 1 else ""),
                             folder / f"{missing[0]}.txt")
-    out = {fid: read_prediction_file(folder / f"{fid}.txt", strict) for fid in frames}
+    out = {fid: read_prediction_file(folder / f"{fid}.txt", strict)
+           for fid in _progress(frames, f"reading {folder.name}")}
     check_score_consistency(out, lambda fid: folder / f"{fid}.txt")
     return out
 
