@@ -154,11 +154,22 @@ def _pct(num, den):
 def score_split(split: SplitBoxes, protocol: Protocol) -> tuple[dict, dict]:
     """Every metric of the protocol for one method.
 
-    Returns (summary, curves): summary has ``ap_{bev,3d}_{r40,r11}[iou][range]``
-    (percent), ``max_recall_{bev,3d}[iou][class|"all"][range]`` (percent or None when
-    there is no GT of that class in range) and ``label_quality_bev[iou][range]``
-    ``{"precision", "recall", "tp", "n_pred", "n_gt"}`` (percent or None); curves has
-    ``[metric][iou][range] = {"precision": [41], "recall": [41], "thresholds": [...]}``.
+    Returns (summary, curves).
+
+    summary
+        ``ap_{bev,3d}_{r40,r11}[iou][range]``: KITTI AP in percent (0 without GT).
+        ``max_recall_{bev,3d}[iou][class | "all"][range]``: percent of the valid GT of
+        that class that are true positives of a threshold pass with every detection
+        active (one pooled "Dynamic" matching, split by GT type afterwards); None
+        when there is no GT of that class in the range.
+        ``label_quality_bev[iou][range]``: ``precision`` and ``recall`` (percent, None
+        on an empty denominator) of a greedy one-to-one matching by descending BEV
+        IoU > iou, scores ignored (every box counts, as for seeds and pseudo-labels),
+        with the counts ``tp_pred, n_pred, tp_gt, n_gt``. In soft mode a box in range
+        that matches one just outside counts as matched.
+    curves
+        ``[metric][iou][range] = {"precision": [41], "recall": [41], "thresholds": [T]}``:
+        the precision envelope and recall at the score thresholds (zero past T).
     """
     gt_z = split.gt_boxes[:, 2]
     dt_z = split.dt_boxes[:, 2]
