@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
+import numpy as np
+
 from .. import __version__
 from ..errors import ConfigError
 from .loading import check_score_consistency, gt_source, load_ground_truth, load_predictions
@@ -13,8 +15,6 @@ from .scoring import build_split, range_flags, score_split
 
 
 def _gt_counts(gt: dict, protocol: Protocol) -> dict:
-    import numpy as np
-
     z = np.concatenate([lab.loc[:, 2] for lab in gt.values()]) if gt else np.zeros(0)
     return {range_label(lo, hi): int((range_flags(z, lo, hi, "hard") == 0).sum())
             for lo, hi in protocol.ranges}
