@@ -277,10 +277,46 @@ def _build_grid(xyz, groups, origin, inv_cell):
 
 
 @njit(cache=True)
-def _count_kernel(queries, origin, inv_cell, table_keys, table_cells, shift, start, sxyz,
-                  sgroup, group_mask, use_mask, r2, out):
+def _query_order(queries, origin, inv_cell):
+    """Queries sorted by cell, so consecutive queries share their neighbour lookups."""
+    n = queries.shape[0]
+    keys = np.empty(n, np.int64)
+    for i in range(n):
+        keys[i] = (np.int64(np.floor((queries[i, 0] - origin[0]) * inv_cell)) * 4194304
+                   + np.int64(np.floor((queries[i, 1] - origin[1]) * inv_cell))) * 4194304 \
+            + np.int64(np.floor((queries[i, 2] - origin[2]) * inv_cell))
+    return np.argsort(keys, kind="mergesort")
+
+
+@njit(cache=True)
+def _masked_cell_counts(start, sgroup, group_mask):
+    ncells = start.shape[0] - 1
+    out = np.zeros(ncells, np.int64)
+    for c in range(ncells):
+        k = 0
+        for j in range(start[c], start[c + 1]):
+            if group_mask[sgroup[j]]:
+                k += 1
+        out[c] = k
+    return out
+
+
+@njit(cache=True)
+def _count_kernel(queries, order, origin, inv_cell, table_keys, table_cells, shift, start, cell_counts,
+                  sxyz, sgroup, group_mask, use_mask, r2, out):
     lim = np.int64(1) << 21
-    for i in range(queries.shape[0]):
+    a = 1.0 / inv_cell
+    # cells are widened by this much when deciding "wholly outside" / "wholly inside",
+    # far above the rounding of a point's cell assignment, so both decisions are safe
+    eps = 1e-7
+    span = 2  # a cell is half the radius: neighbours within two cells
+    width = 2 * span + 1
+    nb = np.full(width * width * width, -1, np.int64)
+    prev_x = np.int64(-1 << 40)
+    prev_y = prev_x
+    prev_z = prev_x
+    for ii in range(order.shape[0]):
+        i = order[ii]
         qx = queries[i, 0]
         qy = queries[i, 1]
         qz = queries[i, 2]
@@ -288,24 +324,50 @@ def _count_kernel(queries, origin, inv_cell, table_keys, table_cells, shift, sta
         fy = np.floor((qy - origin[1]) * inv_cell)
         fz = np.floor((qz - origin[2]) * inv_cell)
         # far outside the grid (also keeps the float -> int conversion defined)
-        if not (-2.0 <= fx <= lim + 1.0 and -2.0 <= fy <= lim + 1.0 and -2.0 <= fz <= lim + 1.0):
+        if not (-4.0 <= fx <= lim + 3.0 and -4.0 <= fy <= lim + 3.0 and -4.0 <= fz <= lim + 3.0):
             out[i] = 0
             continue
         cx = np.int64(fx)
         cy = np.int64(fy)
         cz = np.int64(fz)
+        if cx != prev_x or cy != prev_y or cz != prev_z:
+            k = 0
+            for ix in range(cx - span, cx + span + 1):
+                for iy in range(cy - span, cy + span + 1):
+                    for iz in range(cz - span, cz + span + 1):
+                        if ix < 0 or ix >= lim or iy < 0 or iy >= lim or iz < 0 or iz >= lim:
+                            nb[k] = -1
+                        else:
+                            nb[k] = _lookup(table_keys, table_cells, shift, _pack(ix, iy, iz))
+                        k += 1
+            prev_x = cx
+            prev_y = cy
+            prev_z = cz
         cnt = 0
-        for ix in range(cx - 1, cx + 2):
-            if ix < 0 or ix >= lim:
-                continue
-            for iy in range(cy - 1, cy + 2):
-                if iy < 0 or iy >= lim:
-                    continue
-                for iz in range(cz - 1, cz + 2):
-                    if iz < 0 or iz >= lim:
-                        continue
-                    c = _lookup(table_keys, table_cells, shift, _pack(ix, iy, iz))
+        k = -1
+        for ix in range(cx - span, cx + span + 1):
+            lx = origin[0] + ix * a - eps
+            hx = lx + a + 2 * eps
+            dminx = max(lx - qx, 0.0, qx - hx)
+            dmaxx = max(qx - lx, hx - qx)
+            for iy in range(cy - span, cy + span + 1):
+                ly = origin[1] + iy * a - eps
+                hy = ly + a + 2 * eps
+                dminy = max(ly - qy, 0.0, qy - hy)
+                dmaxy = max(qy - ly, hy - qy)
+                for iz in range(cz - span, cz + span + 1):
+                    k += 1
+                    c = nb[k]
                     if c < 0:
+                        continue
+                    lz = origin[2] + iz * a - eps
+                    hz = lz + a + 2 * eps
+                    dminz = max(lz - qz, 0.0, qz - hz)
+                    if dminx * dminx + dminy * dminy + dminz * dminz > r2:
+                        continue
+                    dmaxz = max(qz - lz, hz - qz)
+                    if dmaxx * dmaxx + dmaxy * dmaxy + dmaxz * dmaxz < r2:
+                        cnt += cell_counts[c]  # the whole cell is within r
                         continue
                     for j in range(start[c], start[c + 1]):
                         if use_mask and not group_mask[sgroup[j]]:
@@ -330,15 +392,18 @@ class RadiusIndex:
     points : ndarray of shape (N, 3), metres
         Any common frame (world, for reuse across origin frames).
     radius : float
-        The query radius r (metres); the cell is r a hair enlarged.
+        The query radius r (metres); the cell is r / 2 a hair enlarged.
     groups : ndarray of shape (N,) of int, optional
         A tag per point (the scan it came from); :meth:`count` can restrict to a
         subset of tags. Default: all 0.
 
     Notes
     -----
-    Building is O(N); a query visits the 27 cells around it and checks distances
-    exactly, so counts equal ``cKDTree(points).query_ball_point(q, r,
+    Building is O(N). A query looks at the 5 x 5 x 5 half-radius cells around it
+    (queries are visited in cell order, so neighbours share the hash lookups): a cell
+    wholly beyond r is skipped, a cell wholly within r adds its count at once (as a
+    k-d tree adds a whole node), and only the cells the sphere cuts are checked point
+    by point, exactly; so counts equal ``cKDTree(points).query_ball_point(q, r,
     return_length=True)``.
     """
 
@@ -352,19 +417,22 @@ class RadiusIndex:
         if groups.shape != (self.n,):
             raise ValueError(f"groups must have shape ({self.n},), got {groups.shape}")
         self.n_groups = int(groups.max()) + 1 if self.n else 1
-        self._inv_cell = 1.0 / (self.radius * _CELL_MARGIN)
+        # half-radius cells: dense neighbourhoods are mostly whole cells, counted at once
+        self._inv_cell = 2.0 / (self.radius * _CELL_MARGIN)
         if self.n:
             lo = pts.min(axis=0)
             span = (pts.max(axis=0) - lo) * self._inv_cell
             if np.any(span > _AXIS_CELLS - 3):
                 raise ValueError(f"cloud spans {np.max(span):.0f} cells an axis; the grid "
                                  f"holds {_AXIS_CELLS - 3} (radius {self.radius} m)")
-            # one empty cell of margin below, so every neighbour cell of a point is >= 0
-            self._origin = lo - 1.0 / self._inv_cell
+            # two empty cells of margin below, so every neighbour cell of a point is >= 0
+            self._origin = lo - 2.0 / self._inv_cell
         else:
             self._origin = np.zeros(3)
         (self._keys, self._cells, self._shift, self._start, self._sxyz,
          self._sgroup) = _build_grid(pts, np.ascontiguousarray(groups), self._origin, self._inv_cell)
+        self._all_counts = np.diff(self._start)
+        self._mask_counts: dict = {}
 
     def count(self, queries: np.ndarray, group_mask: np.ndarray | None = None) -> np.ndarray:
         """Points within ``radius`` of each query (distance <= r counts).
@@ -388,9 +456,18 @@ class RadiusIndex:
             mask = np.zeros(max(self.n_groups, 1), np.bool_)
             gm = np.asarray(group_mask, np.bool_).reshape(-1)
             mask[:min(len(gm), len(mask))] = gm[:len(mask)]
+            key = mask.tobytes()
+            if key not in self._mask_counts:
+                # a handful of masks per index (one per traversal of each origin frame)
+                if len(self._mask_counts) >= 16:
+                    self._mask_counts.clear()
+                self._mask_counts[key] = _masked_cell_counts(self._start, self._sgroup, mask)
+            cell_counts = self._mask_counts[key]
         else:
             mask = np.ones(1, np.bool_)
-        _count_kernel(q, self._origin, self._inv_cell, self._keys, self._cells, self._shift,
-                      self._start, self._sxyz, self._sgroup, mask, use_mask,
+            cell_counts = self._all_counts
+        order = _query_order(q, self._origin, self._inv_cell)
+        _count_kernel(q, order, self._origin, self._inv_cell, self._keys, self._cells, self._shift,
+                      self._start, cell_counts, self._sxyz, self._sgroup, mask, use_mask,
                       self.radius * self.radius, out)
         return out
