@@ -33,13 +33,12 @@ def front_calib():
 def box_surface(rng, box, n):
     """n points on the sides and top of a LiDAR box (x y z l w h yaw), 2 cm noise."""
     x, y, z, l, w, h, yaw = box
-    face = rng.integers(0, 5, n)
+    face = rng.integers(0, 5, n)  # 0/1 front/back, 2/3 left/right, 4 top
     u, v = rng.uniform(-0.5, 0.5, n), rng.uniform(-0.5, 0.5, n)
-    local = np.zeros((n, 3))
-    local[:, 0] = np.where(face == 0, 0.5, np.where(face == 1, -0.5, u)) * l
-    local[:, 1] = np.where(face == 2, 0.5, np.where(face == 3, -0.5, v if True else 0)) * w
-    local[face < 2, 1] = v[face < 2] * w
-    local[:, 2] = np.where(face == 4, 0.5, rng.uniform(-0.5, 0.5, n)) * h
+    local = np.column_stack([u * l, v * w, rng.uniform(-0.5, 0.5, n) * h])
+    local[face == 0, 0], local[face == 1, 0] = l / 2, -l / 2
+    local[face == 2, 1], local[face == 3, 1] = w / 2, -w / 2
+    local[face == 4, 2] = h / 2
     local += rng.normal(0, 0.02, (n, 3))
     c, s = np.cos(yaw), np.sin(yaw)
     return np.column_stack([x + local[:, 0] * c - local[:, 1] * s, y + local[:, 0] * s + local[:, 1] * c,
