@@ -80,7 +80,7 @@ def generate(out, preset: str = "tiny", fmt: str = "lyft", seed: int = 0, overwr
         tdir = tmp / spec.tables_dir
         tdir.mkdir()
         for name in sorted(tables):
-            (tdir / f"{name}.json").write_text(json.dumps(tables[name], indent=1) + "\n")
+            (tdir / f"{name}.json").write_text(json.dumps(tables[name]) + "\n")
         lidar = cfg.lidar(fmt)
         meta = {"generator": f"modest-bench {__version__} synth", "preset": preset, "seed": seed, "format": fmt,
                 "tables": spec.tables_dir, "version": spec.tables_dir if fmt == "nuscenes" else "v1.01",

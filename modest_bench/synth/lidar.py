@@ -102,7 +102,7 @@ class RayCaster:
         return t, prim, out["Ng"]
 
 
-def scan(spec: LidarSpec, casters, reflectivities, origin, rotation, rng):
+def scan(spec: LidarSpec, casters, reflectivities, origin, rotation, rng, labels: bool = False):
     """One sweep of the sensor, free of ego motion (all rays from one pose).
 
     Parameters
@@ -113,12 +113,14 @@ def scan(spec: LidarSpec, casters, reflectivities, origin, rotation, rng):
     origin : (3,) sensor position in the casters' frame, metres
     rotation : (3, 3) sensor-to-casters'-frame rotation
     rng : numpy Generator for noise and dropout
+    labels : also return what each point hit
 
     Returns
     -------
     points : ndarray (N, 3) float64, sensor frame, metres
     intensity : ndarray (N,) float64, 0-255
     ring : ndarray (N,) int
+    hit : (caster index (N,), face index (N,)), only with ``labels``
     """
     dirs_s, ring = spec.directions()
     dirs_w = dirs_s @ np.asarray(rotation, np.float64).T
@@ -126,12 +128,16 @@ def scan(spec: LidarSpec, casters, reflectivities, origin, rotation, rng):
     best_t = np.full(len(dirs_w), MISS)
     best_refl = np.zeros(len(dirs_w))
     best_cos = np.zeros(len(dirs_w))
-    for caster, refl in zip(casters, reflectivities):
+    best_caster = np.full(len(dirs_w), -1, np.int64)
+    best_prim = np.full(len(dirs_w), -1, np.int64)
+    for ci, (caster, refl) in enumerate(zip(casters, reflectivities)):
         t, prim, normal = caster.cast(origins, dirs_w)
         nearer = t < best_t
         if not np.any(nearer):
             continue
         best_t[nearer] = t[nearer]
+        best_caster[nearer] = ci
+        best_prim[nearer] = prim[nearer]
         best_refl[nearer] = refl[prim[nearer]]
         nrm = normal[nearer].astype(np.float64)
         nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
@@ -148,4 +154,6 @@ def scan(spec: LidarSpec, casters, reflectivities, origin, rotation, rng):
     # a Lambertian return that weakens with range, plus speckle
     inten = 255.0 * best_refl[keep] * (0.35 + 0.65 * best_cos[keep]) * np.exp(-r / 150.0)
     inten = np.clip(inten * rng.uniform(0.85, 1.15, len(r)), 0.0, 255.0)
+    if labels:
+        return points, np.round(inten), ring[keep], (best_caster[keep], best_prim[keep])
     return points, np.round(inten), ring[keep]

@@ -77,8 +77,8 @@ class SynthConfig:
     loc_noise: float = 0.03
     vehicle_density: float = 1.2
     parked_fraction: float = 0.45
-    pedestrian_density: float = 3.0
-    standing_density: float = 1.0
+    pedestrian_density: float = 1.5
+    standing_density: float = 0.6
     cyclist_density: float = 0.4
     annotate_range: float = 100.0
     min_annotation_points: int = 1
@@ -99,8 +99,8 @@ PRESETS = {
     "tiny": SynthConfig(preset="tiny", duration_s=8.0, traversals=3, reverse_traversals=1, routes=1,
                         azimuth_res_deg=0.6, sweep_hz=4.0),
     # the main job: ~800 keyframes in well under a minute on 2 cores
-    "demo": SynthConfig(preset="demo", duration_s=18.0, traversals=3, reverse_traversals=2, routes=1,
-                        azimuth_res_deg=0.3, sweep_hz=6.0),
+    "demo": SynthConfig(preset="demo", duration_s=16.0, traversals=3, reverse_traversals=2, routes=1,
+                        azimuth_res_deg=0.4, sweep_hz=6.0),
     # quality benchmark: thousands of keyframes, real sensor resolution
     "bench": SynthConfig(preset="bench", duration_s=25.0, traversals=4, reverse_traversals=3, routes=2,
                          sweep_hz=10.0),

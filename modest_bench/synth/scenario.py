@@ -164,7 +164,6 @@ class FrameJob:
     district: int
     spec: LidarSpec
     sensor_true: np.ndarray     # (4, 4) sensor -> local, real pose
-    sensor_written: np.ndarray  # (4, 4) sensor -> local, as logged
     fixed_key: tuple
     fixed: tuple
     moving: tuple
@@ -205,7 +204,7 @@ def frame_jobs(p: Plan, seq: Sequence, out: Path, file_of):
         cand = np.flatnonzero(dist < p.cfg.annotate_range) if sc.keyframe else np.zeros(0, np.int64)
         pose = np.stack([x, y, z, yaw], 1)
         jobs.append(FrameJob(fmt=p.fmt, seed=p.seed, district=seq.district, spec=spec, sensor_true=sensor_true,
-                             sensor_written=sc.ego_written @ s2e, fixed_key=(p.fmt, p.seed, seq.index),
+                             fixed_key=(p.fmt, p.seed, seq.index),
                              fixed=fixed, moving=([a.category[i] for i in moving], pose[moving], a.size[moving],
                                                   refl[moving]),
                              cand_poses=pose[cand], cand_sizes=a.size[cand],
@@ -223,21 +222,34 @@ def _fixed_caster(key, fixed):
     if key not in _FIXED_CACHE:
         if len(_FIXED_CACHE) > 4:
             _FIXED_CACHE.clear()
-        v, f, rf = object_meshes(*fixed)
-        _FIXED_CACHE[key] = (RayCaster(v, f), rf)
+        v, f, rf, owner = object_meshes(*fixed)
+        _FIXED_CACHE[key] = (RayCaster(v, f), rf, owner)
     return _FIXED_CACHE[key]
+
+
+# The annotated box is the object's size; its mesh is this much smaller on every side
+# but the bottom (metres), so range noise (2 cm) and localization noise (a few cm) keep
+# the object's points inside its box, as human annotators leave a small margin.
+BOX_MARGIN = 0.06
 
 
 @lru_cache(maxsize=8192)
 def _object_mesh(shape, l, w, h):
     # an object keeps its size over a drive, so its mesh is built once per worker
-    return meshes.object_mesh(shape, l, w, h)
+    m = BOX_MARGIN
+    return meshes.object_mesh(shape, l - 2 * m, w - 2 * m, h - m)
 
 
 def object_meshes(shapes, poses, sizes, refl):
-    """One mesh (local frame) of all objects and its per-face reflectivity."""
-    parts, rf = [], []
-    for shape, (x, y, z, yaw), (l, w, h), r in zip(shapes, poses, sizes, refl):
+    """One mesh (local frame) of all objects.
+
+    Returns
+    -------
+    vertices (V, 3), faces (F, 3), reflectivity (F,) float32, owner (F,) int: the
+    object each face belongs to
+    """
+    parts, rf, owner = [], [], []
+    for k, (shape, (x, y, z, yaw), (l, w, h), r) in enumerate(zip(shapes, poses, sizes, refl)):
         v, f = _object_mesh(shape, float(l), float(w), float(h))
         c, s = np.cos(yaw), np.sin(yaw)
         vw = np.empty_like(v)
@@ -246,8 +258,11 @@ def object_meshes(shapes, poses, sizes, refl):
         vw[:, 2] = z + v[:, 2]
         parts.append((vw, f))
         rf.append(np.full(len(f), r, np.float32))
+        owner.append(np.full(len(f), k, np.int64))
     v, f = meshes.merge(parts)
-    return v, f, (np.concatenate(rf) if rf else np.zeros(0, np.float32))
+    if not rf:
+        return v, f, np.zeros(0, np.float32), np.zeros(0, np.int64)
+    return v, f, np.concatenate(rf), np.concatenate(owner)
 
 
 def points_in_boxes(points, poses, sizes) -> np.ndarray:
@@ -263,17 +278,40 @@ def points_in_boxes(points, poses, sizes) -> np.ndarray:
     # only the points within a box's circumscribed circle need the exact test
     tree = cKDTree(points[:, :2])
     radius = 0.5 * np.hypot(sizes[:, 0], sizes[:, 1]) + 1e-6
-    for k, near in enumerate(tree.query_ball_point(poses[:, :2], radius)):
-        if not near:
-            continue
-        x, y, z, yaw = poses[k]
-        l, w, h = sizes[k]
-        d = points[near] - np.array([x, y, z + h / 2])
-        c, s = np.cos(yaw), np.sin(yaw)
-        u = c * d[:, 0] + s * d[:, 1]
-        v = -s * d[:, 0] + c * d[:, 1]
-        counts[k] = int(np.count_nonzero((np.abs(u) <= l / 2) & (np.abs(v) <= w / 2) & (np.abs(d[:, 2]) <= h / 2)))
-    return counts
+    near = tree.query_ball_point(poses[:, :2], radius)
+    box = np.repeat(np.arange(len(poses)), [len(n) for n in near])
+    if not len(box):
+        return counts
+    pt = np.concatenate([np.asarray(n, np.int64) for n in near])
+    d = points[pt] - poses[box, :3]
+    d[:, 2] -= sizes[box, 2] / 2
+    c, s = np.cos(poses[box, 3]), np.sin(poses[box, 3])
+    u = c * d[:, 0] + s * d[:, 1]
+    v = -s * d[:, 0] + c * d[:, 1]
+    inside = (np.abs(u) <= sizes[box, 0] / 2) & (np.abs(v) <= sizes[box, 1] / 2) & (np.abs(d[:, 2]) <= sizes[box, 2] / 2)
+    return np.bincount(box[inside], minlength=len(poses)).astype(np.int64)
+
+
+def cast_frame(job: FrameJob):
+    """Cast one scan; also say which object each point hit.
+
+    Returns
+    -------
+    points (N, 3) sensor frame, intensity (N,), ring (N,), and ``source`` (N,) int: for
+    each point, -1 if it hit the static world, else the index of the object it hit in
+    ``job.fixed`` (0..F-1) or ``job.moving`` (F..F+M-1)
+    """
+    static, static_refl = _static_caster(job.fmt, job.seed, job.district)
+    fixed, fixed_refl, fixed_owner = _fixed_caster(job.fixed_key, job.fixed)
+    v, f, rf, owner = object_meshes(*job.moving)
+    rng = np.random.default_rng(job.noise_seed)
+    pts, inten, ring, (which, prim) = scan(job.spec, [static, fixed, RayCaster(v, f)],
+                                           [static_refl, fixed_refl, rf], job.sensor_true[:3, 3],
+                                           job.sensor_true[:3, :3], rng, labels=True)
+    source = np.full(len(pts), -1, np.int64)
+    source[which == 1] = fixed_owner[prim[which == 1]]
+    source[which == 2] = owner[prim[which == 2]] + len(job.fixed[0])
+    return pts, inten, ring, source
 
 
 def render_frame(job: FrameJob):
@@ -282,21 +320,18 @@ def render_frame(job: FrameJob):
     Returns
     -------
     n_points : int
-    counts : ndarray (C,) int, points inside each candidate box, counted the way the SDKs
-        do: float32 points mapped to the world through the *logged* pose
+    counts : ndarray (C,) int, points inside each candidate box (float32 points, as the
+        SDKs read them)
     """
-    static, static_refl = _static_caster(job.fmt, job.seed, job.district)
-    fixed, fixed_refl = _fixed_caster(job.fixed_key, job.fixed)
-    v, f, rf = object_meshes(*job.moving)
-    rng = np.random.default_rng(job.noise_seed)
-    pts, inten, ring = scan(job.spec, [static, fixed, RayCaster(v, f)], [static_refl, fixed_refl, rf],
-                            job.sensor_true[:3, 3], job.sensor_true[:3, :3], rng)
+    pts, inten, ring, _ = cast_frame(job)
     last = np.ones(len(pts)) if job.columns == "lyft" else ring.astype(np.float64)
     arr = np.concatenate([pts, inten[:, None], last[:, None]], 1).astype(np.float32)
     Path(job.path).parent.mkdir(parents=True, exist_ok=True)
     arr.tofile(job.path)
     counts = np.zeros(len(job.cand_poses), np.int64)
     if len(counts):
-        pw = arr[:, :3].astype(np.float64) @ job.sensor_written[:3, :3].T + job.sensor_written[:3, 3]
+        # boxes are written through the logged pose exactly as the points are (tables.py),
+        # so counting in the true frame is counting what the SDKs will see
+        pw = arr[:, :3].astype(np.float64) @ job.sensor_true[:3, :3].T + job.sensor_true[:3, 3]
         counts = points_in_boxes(pw, job.cand_poses, job.cand_sizes)
     return len(pts), counts

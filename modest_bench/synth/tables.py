@@ -151,6 +151,11 @@ def build_tables(plan, spec: FormatSpec, results) -> tuple:
             if not sc.keyframe:
                 continue
             x, y, z, yaw = a.poses(d, sc.t)
+            # annotators label boxes on the scan, so a box carries the logged pose's error
+            # like the scan's points do: world box = logged pose o true pose^-1 o true box
+            fix = sc.ego_written @ np.linalg.inv(sc.ego_true)
+            centre = np.stack([x, y, z + a.size[:, 2] / 2], 1) @ fix[:3, :3].T + fix[:3, 3]
+            yaw = yaw + np.arctan2(fix[1, 0], fix[0, 0])
             for j, k in enumerate(near):
                 if counts[j] < cfg.min_annotation_points:
                     continue
@@ -161,7 +166,7 @@ def build_tables(plan, spec: FormatSpec, results) -> tuple:
                        "sample_token": sample_of[sc.index], "instance_token": tok("instance", seq.index, int(k)),
                        "visibility_token": spec.visibility_token,
                        "attribute_tokens": [attr_token[attr]] if attr else [],
-                       "translation": [float(x[k]) + ox, float(y[k]) + oy, float(z[k]) + h / 2],
+                       "translation": [float(centre[k, 0]) + ox, float(centre[k, 1]) + oy, float(centre[k, 2])],
                        "size": [w, l, h], "rotation": yaw_quat(float(yaw[k])),
                        "num_lidar_pts": int(counts[j]), "num_radar_pts": 0}
                 tracks.setdefault(int(k), []).append(rec)

@@ -98,8 +98,8 @@ def _fill_lane(rng, perimeter, density, min_gap, categories, keep_out=None):
 
 
 def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int, ego_speed: float,
-                vehicle_density: float = 1.2, parked_fraction: float = 0.45, pedestrian_density: float = 3.0,
-                standing_density: float = 1.0, cyclist_density: float = 0.4) -> Actors:
+                vehicle_density: float = 1.2, parked_fraction: float = 0.45, pedestrian_density: float = 1.5,
+                standing_density: float = 0.6, cyclist_density: float = 0.4) -> Actors:
     """Draw the mobile objects of one traversal.
 
     Parameters
