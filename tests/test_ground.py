@@ -108,3 +108,16 @@ def test_real_kitti_scan_ground_fits(realdata, frame):
     h = ground.height_above_plane(pts, plane)
     near = (np.hypot(pts[:, 0], pts[:, 1]) < 20) & (np.abs(h) < 0.1)
     assert near.sum() > 5000  # the road near the car is on the plane
+
+
+def test_plane_file_round_trip(tmp_path):
+    """planes/ID.txt as OpenPCDet's get_road_plane and Dataset.plane read it."""
+    from modest_bench.dataset import Dataset
+
+    (tmp_path / "meta.json").write_text("{}")
+    rect = np.array([0.003, -0.9999, 0.012, 1.73])
+    ground.write_plane_file(tmp_path / "training/planes/000000.txt", rect)
+    lines = (tmp_path / "training/planes/000000.txt").read_text().splitlines()
+    assert lines[:3] == ["# Plane", "Width 4", "Height 1"]
+    np.testing.assert_array_equal([float(v) for v in lines[3].split()], rect)  # OpenPCDet reads line 4
+    np.testing.assert_array_equal(Dataset(tmp_path).plane("000000"), rect)
