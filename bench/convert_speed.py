@@ -5,7 +5,9 @@
 
 1. Writes the synthetic world of ``--preset`` in Lyft and in nuScenes format (the time
    of that is not counted) and converts each (``convert_lyft`` / ``convert_nuscenes``,
-   ``--workers`` processes): frames/s over every exported frame (nuScenes sweeps too).
+   ``--workers`` processes): frames/s over every exported frame (nuScenes sweeps too),
+   table loading included, SDK import excluded; then the rerun that finds every frame
+   done (the resume path).
 2. Builds a road network of ``--frames`` poses (sequences of 200 frames, 1.5-3.5 m
    apart, on 5 ring roads driven both ways, ~6 same-direction traversals a place)
    and times ``build_traversal_index`` (cKDTree + numba; compile excluded, reported
@@ -53,6 +55,9 @@ def bench_convert(preset: str, workers: int, tmp: Path) -> list:
     from modest_bench.dataset import Dataset
     from modest_bench.synth import generate
 
+    import lyft_dataset_sdk.lyftdataset  # noqa: F401  (the SDK imports take seconds: not timed)
+    import nuscenes.nuscenes  # noqa: F401
+
     rows = []
     for fmt, fn in (("lyft", convert_lyft), ("nuscenes", convert_nuscenes)):
         raw = generate(tmp / f"raw_{fmt}", preset=preset, fmt=fmt, seed=0)
@@ -92,7 +97,7 @@ def bench_index(n_frames: int, n_brute: int) -> list:
     return [
         (f"traversal index, {len(xy)} frames (cKDTree + numba)", f"{len(fast)} kept, "
          f"{per_origin:.1f} traversals each", f"{fast_s:.2f} s", "target < 10 s",
-         f"compile/cache {compile_s:.2f} s apart"),
+         f"numba compile/cache load {compile_s:.2f} s, not counted"),
         (f"brute force O(n^2), {len(sub)} origins, extrapolated", "same on the subset",
          f"{brute_s:.1f} s", "", f"{brute_s / fast_s:.0f}x slower"),
     ]
