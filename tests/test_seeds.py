@@ -325,3 +325,11 @@ def test_console_script_subprocess(tmp_path):
                         "--workers", "1"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "6 modest-pp seeds in 1 frames" in r.stdout
+
+
+@pytest.mark.slow
+def test_ray_executor_matches_local(handmade, tmp_path):
+    pytest.importorskip("ray")
+    a = generate_seeds(handmade, tmp_path / "local", workers=1, progress=False)
+    b = generate_seeds(handmade, tmp_path / "ray", workers=2, executor="ray", progress=False)
+    assert snapshot(a) == snapshot(b)
