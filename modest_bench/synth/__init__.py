@@ -8,7 +8,7 @@ Modules: ``world`` (districts: ring roads, ground, static background), ``traffic
 (writers), ``presets`` (tiny / demo / bench).
 """
 
-from .generate import generate
+from .pipeline import generate
 from .presets import PRESETS, SynthConfig, make_config
 
 __all__ = ["generate", "PRESETS", "SynthConfig", "make_config"]
