@@ -152,6 +152,9 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
         raise ConfigError(f"The 'axis' parameter of convert must be one of ('x', 'y'). Got {axis!r} instead.")
     if not jobs:
         raise DataError("no LiDAR frames to convert (check the location / scene filters)")
+    if cutoff != "auto" and test_share is not None:
+        raise ConfigError("The 'test_share' parameter of convert only applies with cutoff='auto'. "
+                          f"Got test_share={test_share!r} with cutoff={cutoff!r}.")
     col = 0 if axis == "x" else 1
     by_seq: dict = {}
     for j in jobs:

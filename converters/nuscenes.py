@@ -61,11 +61,14 @@ def nuscenes_jobs(nusc, *, location="boston-seaport", sweeps=True, lidar="LIDAR_
                   camera="CAM_FRONT", planes=False) -> list:
     """FrameJobs of the keyframes (and sweeps) of the scenes at ``location`` (None: all)."""
     jobs = []
+    by_scene: dict = {}
+    for s in nusc.sample:
+        by_scene.setdefault(s["scene_token"], []).append(s)
     for scene in sorted(nusc.scene, key=lambda s: s["name"]):
         log = nusc.get("log", scene["log_token"])
         if location is not None and log["location"] != location:
             continue
-        samples = [s for s in nusc.sample if s["scene_token"] == scene["token"]]
+        samples = by_scene.get(scene["token"], [])
         if not samples:
             continue
         samples.sort(key=lambda s: s["timestamp"])
