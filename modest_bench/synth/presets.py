@@ -98,8 +98,9 @@ PRESETS = {
     # tests: a few seconds; 3 forward + 1 reverse drive per district, a coarse azimuth
     "tiny": SynthConfig(preset="tiny", duration_s=8.0, traversals=3, reverse_traversals=1, routes=1,
                         azimuth_res_deg=0.6, sweep_hz=4.0),
-    # the main job: ~800 keyframes in well under a minute on 2 cores
-    "demo": SynthConfig(preset="demo", duration_s=16.0, traversals=3, reverse_traversals=2, routes=1,
+    # the main job: 840 Lyft keyframes (3 + 3 drives of 14 s per district, so frames of
+    # both directions have >= 2 other traversals) in well under a minute on 2 cores
+    "demo": SynthConfig(preset="demo", duration_s=14.0, traversals=3, reverse_traversals=3, routes=1,
                         azimuth_res_deg=0.4, sweep_hz=6.0),
     # quality benchmark: thousands of keyframes, real sensor resolution
     "bench": SynthConfig(preset="bench", duration_s=25.0, traversals=4, reverse_traversals=3, routes=2,
