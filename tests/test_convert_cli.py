@@ -136,19 +136,26 @@ def test_missing_table(realdata, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def linked_raw(src: Path, dst: Path, victim_index: int) -> tuple[Path, Path]:
+    """A raw Lyft folder of symlinks to ``src`` whose lidar file ``victim_index`` is a
+    private copy (to damage)."""
+    dst.mkdir()
+    for p in src.iterdir():
+        if p.name != "lidar":
+            (dst / p.name).symlink_to(p)
+    (dst / "lidar").mkdir()
+    files = sorted((src / "lidar").iterdir())
+    for p in files:
+        (dst / "lidar" / p.name).symlink_to(p)
+    victim = dst / "lidar" / files[victim_index].name
+    victim.unlink()
+    return victim, files[victim_index]
+
+
 def test_truncated_lyft_file_is_cut_with_a_warning(tiny_lyft_raw, tiny_lyft_data, tmp_path):
     raw = tmp_path / "raw"
-    raw.mkdir()
-    for p in tiny_lyft_raw.iterdir():
-        if p.name != "lidar":
-            (raw / p.name).symlink_to(p)
-    (raw / "lidar").mkdir()
-    files = sorted((tiny_lyft_raw / "lidar").iterdir())
-    for p in files:
-        (raw / "lidar" / p.name).symlink_to(p)
-    victim = raw / "lidar" / files[10].name
-    victim.unlink()
-    victim.write_bytes(files[10].read_bytes()[:-7])  # 13 bytes of a 20-byte point remain
+    victim, original = linked_raw(tiny_lyft_raw, raw, 10)
+    victim.write_bytes(original.read_bytes()[:-7])  # 13 bytes of a 20-byte point remain
     size = victim.stat().st_size
     with pytest.warns(UserWarning, match="not a multiple of 5 float32"):
         out = convert_lyft(raw, tmp_path / "out", workers=1, progress=False)
@@ -204,3 +211,17 @@ def test_library_errors_are_modest_bench_errors(tmp_path):
         warnings.simplefilter("error")
         with pytest.raises(ModestBenchError, match="no such folder"):
             convert_lyft(tmp_path / "nope", tmp_path / "o")
+
+
+def test_nan_point_names_the_frame_and_leaves_no_dataset(tiny_lyft_raw, tmp_path):
+    raw = tmp_path / "raw"
+    victim, original = linked_raw(tiny_lyft_raw, raw, 0)
+    scan = np.fromfile(original, np.float32).reshape(-1, 5)
+    scan[17, 1] = np.nan
+    scan.tofile(victim)
+    out = tmp_path / "out"
+    r = _invoke(CliRunner(), ["convert", "lyft", "--raw", str(raw), "--out", str(out), "--workers", "1",
+                              "--quiet"])
+    assert r.exit_code == 2 and "point 17 has non-finite coordinates" in r.output
+    assert victim.name in r.output and len(r.output.strip().splitlines()) == 1
+    assert not (out / "meta.json").exists() and not list(out.rglob("*.tmp"))
