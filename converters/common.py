@@ -31,7 +31,7 @@ from modest_bench.executors import map_frames
 from modest_bench.io_utils import write_json, write_jsonl, write_text
 from modest_bench.kitti import GT_CLASSES, Calib
 
-from .kitti_writer import FrameJob, convert_frame, remove_stale_tmp, source_points
+from .kitti_writer import convert_frame, quaternion_matrix, remove_stale_tmp, source_points
 from .split import split_sequences
 from .traversals import TraversalParams, build_traversal_index
 
@@ -74,8 +74,6 @@ def map_category(name: str, class_map: dict):
 # ----------------------------------------------------------------------------- geometry
 def rigid(rotation_wxyz, translation) -> np.ndarray:
     """4x4 transform of a calibrated_sensor / ego_pose record."""
-    from .kitti_writer import quaternion_matrix
-
     m = np.eye(4)
     m[:3, :3] = quaternion_matrix(rotation_wxyz)
     m[:3, 3] = np.asarray(translation, np.float64)
