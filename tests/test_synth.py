@@ -91,6 +91,15 @@ def test_tables_and_files_are_complete(fmt, db, tiny_lyft_raw, tiny_nuscenes_raw
     yaw = Quaternion(cs["rotation"]).yaw_pitch_roll[0]
     assert abs(abs(yaw) - (np.pi if fmt == "lyft" else np.pi / 2)) < 0.02
     assert 1.8 < cs["translation"][2] < 1.9
+    # points are in the sensor frame: the road around the car lies ~1.83 m below the sensor
+    sample = db.sample[len(db.sample) // 2]
+    sd = db.get("sample_data", sample["data"]["LIDAR_TOP"])
+    pts = np.fromfile(raw / sd["filename"], np.float32).reshape(-1, 5)
+    r = np.hypot(pts[:, 0], pts[:, 1])
+    ground = np.median(pts[(r > 4) & (r < 8), 2])
+    assert -1.95 < ground < -1.7, ground
+    assert np.all((pts[:, 3] >= 0) & (pts[:, 3] <= 255))
+    assert np.all(pts[:, 4] == 1) if fmt == "lyft" else set(np.unique(pts[:, 4])) <= set(range(32))
 
 
 def test_links_and_instances_are_consistent(db):
