@@ -8,7 +8,8 @@ An SDK adapter (``lyft.py``, ``nuscenes.py``) reads its dataset and hands over o
 2. six-digit frame ids in (sequence, timestamp) order;
 3. every source LiDAR file checked before anything is written;
 4. a plan file (``DATA/.convert_plan.json``) pins the parameters: a rerun with the same
-   plan resumes (finished frames are skipped), a different plan needs ``overwrite``;
+   plan resumes (finished frames are skipped), a different plan needs ``overwrite``
+   (which always rebuilds from scratch);
 5. frames converted in parallel (``executors.map_frames``);
 6. ``frames.jsonl``, ``ImageSets/``, ``traversals.jsonl``, and ``meta.json`` last, so a
    folder with ``meta.json`` is a complete dataset.
@@ -237,7 +238,7 @@ def _prepare_out(out: Path, plan: dict, overwrite: bool) -> None:
                 same = json.loads(plan_path.read_text()) == plan
             except json.JSONDecodeError:
                 same = False
-        if same:
+        if same and not overwrite:
             return  # resume
         if not ours:
             raise ConfigError(f"{out}: exists, is not empty and is not a converted dataset; "

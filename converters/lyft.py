@@ -144,7 +144,8 @@ def convert_lyft(raw, out, *, json_path=None, axis="y", cutoff=1700.0, test_shar
     workers, executor, ray_address
         Parallelism (``modest_bench.executors.map_frames``).
     overwrite : bool
-        Replace an existing conversion made with other parameters.
+        Rebuild ``out`` from scratch; without it a conversion with the same parameters
+        resumes and one with other parameters is refused.
 
     Returns
     -------

@@ -51,7 +51,8 @@ def _common(default_axis, default_cutoff, default_window):
                          help="Index a train frame only with at least this many other traversals."),
             click.option("--planes/--no-planes", default=False, show_default=True,
                          help="Also write RANSAC ground planes (planes/ID.txt)."),
-            click.option("--overwrite", is_flag=True, help="Replace a conversion made with other parameters."),
+            click.option("--overwrite", is_flag=True, help="Rebuild OUT from scratch (needed when it holds a conversion with other "
+                         "parameters; without it a rerun resumes)."),
             click.option("--quiet", is_flag=True, help="No progress bar."),
         ]
         for o in reversed(opts):
