@@ -15,7 +15,11 @@ Frames (``--frames``):
   Lyft roof sensor has 40). PP scores are made up, since these scans have no
   traversals: low (U[0, 0.15]) inside labelled objects, N(0.85, 0.05) elsewhere.
 
-Usage: ``python bench/seeds_speed.py [--repeat 2] [--variant modest]``. Prints a
+* ``--data DATA``: the frames of a converted dataset that have PP scores (e.g. the
+  embedded synthetic Lyft world: ``modest-bench synth --preset tiny --format lyft``,
+  ``convert``, ``pp-score``), with their real PP scores.
+
+Usage: ``python bench/seeds_speed.py [--data DATA] [--limit N] [--repeat 2] [--variant modest]``. Prints a
 Markdown table; timings are wall-clock seconds a frame, single process.
 """
 
@@ -116,28 +120,45 @@ def kitti_frames():
     return frames
 
 
+def dataset_frames(root, limit):
+    from modest_bench.dataset import Dataset
+    from modest_bench.reference.pp_score import load_pp_score, read_manifest
+
+    ds = Dataset(root)
+    man = read_manifest(ds.root)
+    if man is None:
+        sys.exit(f"{root} has no PP scores: run modest-bench pp-score --data {root}")
+    ids = sorted(man.get("frames", {}))[:limit]
+    return [(f"{ds.meta.get('source', 'data')} {fid}", ds.points(fid), load_pp_score(ds.root, fid), ds.calib(fid),
+             ds.image_size(fid)) for fid in ids]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variant", choices=["modest", "modest-pp"], default="modest")
     ap.add_argument("--repeat", type=int, default=1, help="timed runs of ours a frame (best kept)")
     ap.add_argument("--limit", type=int, default=None, help="use only the first N frames")
     ap.add_argument("--skip-baseline", action="store_true")
+    ap.add_argument("--data", default=None, help="a converted dataset with PP scores instead of KITTI")
     args = ap.parse_args(argv)
 
     from modest_bench.reference.seeds import SeedParams, seeds_for_frame
 
-    params = SeedParams.for_variant(args.variant, ground_z_max=-1.3)  # KITTI: sensor 1.73 m up
-    image_size = (1242, 375)
-    frames = kitti_frames()[: args.limit]
+    if args.data:
+        params = SeedParams.for_variant(args.variant)  # Lyft defaults (nuScenes: ground_z_max -1.3)
+        frames = dataset_frames(args.data, args.limit)
+    else:
+        params = SeedParams.for_variant(args.variant, ground_z_max=-1.3)  # KITTI: sensor 1.73 m up
+        frames = [f + ((1242, 375),) for f in kitti_frames()[: args.limit]]
     # compile the numba kernels outside the timings
     warm = np.random.default_rng(0).random(len(frames[0][1])) < 0.2
-    seeds_for_frame(frames[0][1][warm], frames[0][2][warm], frames[0][3], image_size, params)
+    seeds_for_frame(frames[0][1][warm], frames[0][2][warm], frames[0][3], frames[0][4], params)
 
     print(f"variant: {args.variant}\n")
     print("| frame | points | seeds | ours (s) | baseline (s) | ratio | same boxes |")
     print("|---|---|---|---|---|---|---|")
     tot_ours, tot_base = [], []
-    for name, pts, tau, calib in frames:
+    for name, pts, tau, calib, image_size in frames:
         best = np.inf
         for _ in range(max(1, args.repeat)):
             t0 = time.perf_counter()
