@@ -363,6 +363,8 @@ def generate_seeds(data, out, variant: str = "modest", split: str = "train", wor
     """
     ds = Dataset(data)
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out} is a file; the seeds output must be a folder")
     if "ground_z_max" not in params:
         source = str(ds.meta.get("source", "")).lower()
         params["ground_z_max"] = ground.Z_MAX_NUSCENES if "nuscenes" in source else ground.Z_MAX_LYFT

@@ -273,6 +273,10 @@ def test_refuses_foreign_folder_and_names_bad_frame(handmade, tmp_path):
     with pytest.raises(ConfigError, match="not a seeds folder"):
         generate_seeds(handmade, foreign, workers=1, progress=False)
     assert (foreign / "000000.txt").read_text().startswith("Car")
+    with pytest.raises(ConfigError, match="is a file"):
+        generate_seeds(handmade, foreign / "000000.txt", workers=1, progress=False)
+    with pytest.raises(ConfigError, match="frame 000009 is not in split 'train'"):
+        generate_seeds(handmade, tmp_path / "x", workers=1, progress=False, frames=["000000", "000009"])
     # a NaN in one scan: the error names the frame
     import shutil
 
