@@ -224,8 +224,8 @@ def build_district(index: int, origin, seed: int, *, half_size=(130.0, 90.0), co
         # backdrop: buildings on straights, walls / fences / hedges / gaps everywhere
         s = float(rng.uniform(0, 10))
         while s < P - 10:
-            kind = rng.choice(["building", "wall", "fence", "hedge", "gap"], p=[0.4, 0.15, 0.15, 0.15, 0.15])
-            length = float(rng.uniform(10, 35))
+            kind = rng.choice(["building", "wall", "fence", "hedge", "gap"], p=[0.55, 0.12, 0.12, 0.13, 0.08])
+            length = float(rng.uniform(12, 40))
             if kind == "building" and not np.all(ring.is_straight(np.linspace(s, s + length, 8))):
                 kind = "hedge"
             if kind == "building":
@@ -250,7 +250,7 @@ def build_district(index: int, origin, seed: int, *, half_size=(130.0, 90.0), co
                     r = float(rng.uniform(0.35, 0.8))
                     put(meshes.ellipsoid([0, 0, r * 0.8], [r, r, r * 0.9], 4, 8), s + u,
                         side * (BACKDROP + r + float(rng.uniform(0, 0.6))), "bush")
-            s += length + float(rng.uniform(1, 8))
+            s += length + float(rng.uniform(1, 6))
         # street trees: trunk + crown; the crown's bottom stays above 2.3 m, so pedestrians
         # and parked cars pass under it
         for s in np.arange(float(rng.uniform(0, 8)), P, 12.0):
