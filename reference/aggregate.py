@@ -136,7 +136,7 @@ class ScanCache:
         Points kept over all cached scans (float64, 24 bytes a point).
     """
 
-    def __init__(self, max_points: int = 4_000_000):
+    def __init__(self, max_points: int = 12_000_000):
         self.max_points = int(max_points)
         self._items: OrderedDict = OrderedDict()
         self._points = 0
@@ -172,6 +172,16 @@ class ScanCache:
             _, old = self._items.popitem(last=False)
             self._points -= len(old)
         return world
+
+    def size(self, data: Dataset, frame_id: str, role: str = "frame") -> int:
+        """Points of a scan, from its file size when not cached (no read)."""
+        hit = self._items.get(self._key(data, frame_id))
+        if hit is not None:
+            return len(hit)
+        try:
+            return os.path.getsize(data.path("velodyne", frame_id, ".bin")) // 16
+        except OSError:
+            return 0  # reported as missing when the scan is read
 
     def __len__(self) -> int:
         return len(self._items)
@@ -211,10 +221,10 @@ def _lookup(table_keys, table_cells, shift, key):
 
 @njit(cache=True)
 def _build_grid(xyz, groups, origin, inv_cell):
-    """Bucket points by cell. Returns (table_keys, table_cells, shift, start, sxyz,
+    """Bucket points by cell. Returns (table_keys, table_cells, shift, start, sx, sy, sz,
     sgroup): open-addressing hash of cell key -> cell number, the CSR offsets of the
-    cells (ncells + 1,), and the points and their groups in cell order (stable within
-    a cell)."""
+    cells (ncells + 1,), and the coordinates (one array an axis, for vector loads) and
+    groups of the points in cell order (stable within a cell)."""
     n = xyz.shape[0]
     keys = np.empty(n, np.int64)
     for i in range(n):
@@ -263,17 +273,19 @@ def _build_grid(xyz, groups, origin, inv_cell):
     for c in range(ncells):
         start[c + 1] += start[c]
     fill = start[:-1].copy()
-    sxyz = np.empty((n, 3), np.float64)
+    sx = np.empty(n, np.float64)
+    sy = np.empty(n, np.float64)
+    sz = np.empty(n, np.float64)
     sgroup = np.empty(n, np.int64)
     for i in range(n):
         c = cell_of[i]
         k = fill[c]
-        sxyz[k, 0] = xyz[i, 0]
-        sxyz[k, 1] = xyz[i, 1]
-        sxyz[k, 2] = xyz[i, 2]
+        sx[k] = xyz[i, 0]
+        sy[k] = xyz[i, 1]
+        sz[k] = xyz[i, 2]
         sgroup[k] = groups[i]
         fill[c] = k + 1
-    return table_keys, table_cells, 64 - bits, start, sxyz, sgroup
+    return table_keys, table_cells, 64 - bits, start, sx, sy, sz, sgroup
 
 
 @njit(cache=True)
@@ -289,21 +301,24 @@ def _query_order(queries, origin, inv_cell):
 
 
 @njit(cache=True)
-def _masked_cell_counts(start, sgroup, group_mask):
+def _masked_counts(start, sgroup, group_mask):
+    """(points of the masked groups in each cell (ncells,), a 0/1 weight a point (N,))."""
     ncells = start.shape[0] - 1
     out = np.zeros(ncells, np.int64)
+    weight = np.zeros(sgroup.shape[0], np.uint8)
     for c in range(ncells):
         k = 0
         for j in range(start[c], start[c + 1]):
             if group_mask[sgroup[j]]:
+                weight[j] = 1
                 k += 1
         out[c] = k
-    return out
+    return out, weight
 
 
 @njit(cache=True)
 def _count_kernel(queries, order, origin, inv_cell, table_keys, table_cells, shift, start, cell_counts,
-                  sxyz, sgroup, group_mask, use_mask, r2, out):
+                  sx, sy, sz, weight, r2, out):
     lim = np.int64(1) << 21
     a = 1.0 / inv_cell
     # cells are widened by this much when deciding "wholly outside" / "wholly inside",
@@ -369,19 +384,139 @@ def _count_kernel(queries, order, origin, inv_cell, table_keys, table_cells, shi
                     if dmaxx * dmaxx + dmaxy * dmaxy + dmaxz * dmaxz < r2:
                         cnt += cell_counts[c]  # the whole cell is within r
                         continue
+                    # branch-free, so LLVM can vectorise it; weight 0 = not in the traversal
                     for j in range(start[c], start[c + 1]):
-                        if use_mask and not group_mask[sgroup[j]]:
-                            continue
                         # scipy's order: point minus query, summed x, y, z
-                        d = sxyz[j, 0] - qx
+                        d = sx[j] - qx
                         s = d * d
-                        d = sxyz[j, 1] - qy
+                        d = sy[j] - qy
                         s += d * d
-                        d = sxyz[j, 2] - qz
+                        d = sz[j] - qz
                         s += d * d
-                        if s <= r2:
-                            cnt += 1
+                        cnt += weight[j] * (s <= r2)
         out[i] = cnt
+
+
+@njit(cache=True)
+def _count_cols_kernel(queries, order, origin, inv_cell, table_keys, table_cells, shift, start, cell_cols,
+                       sx, sy, sz, pcol, r2, out):
+    """Like _count_kernel for several point sets at once: point j counts in column
+    pcol[j] (-1: nowhere); cell_cols (ncells, T) are the per-column cell counts, out (M, T)."""
+    ncols = cell_cols.shape[1]
+    acc = np.zeros(ncols, np.int64)
+    lim = np.int64(1) << 21
+    a = 1.0 / inv_cell
+    # cells are widened by this much when deciding "wholly outside" / "wholly inside",
+    # far above the rounding of a point's cell assignment, so both decisions are safe
+    eps = 1e-7
+    span = 2  # a cell is half the radius: neighbours within two cells
+    width = 2 * span + 1
+    nb = np.full(width * width * width, -1, np.int64)
+    prev_x = np.int64(-1 << 40)
+    prev_y = prev_x
+    prev_z = prev_x
+    for ii in range(order.shape[0]):
+        i = order[ii]
+        qx = queries[i, 0]
+        qy = queries[i, 1]
+        qz = queries[i, 2]
+        fx = np.floor((qx - origin[0]) * inv_cell)
+        fy = np.floor((qy - origin[1]) * inv_cell)
+        fz = np.floor((qz - origin[2]) * inv_cell)
+        # far outside the grid (also keeps the float -> int conversion defined)
+        if not (-4.0 <= fx <= lim + 3.0 and -4.0 <= fy <= lim + 3.0 and -4.0 <= fz <= lim + 3.0):
+            continue
+        cx = np.int64(fx)
+        cy = np.int64(fy)
+        cz = np.int64(fz)
+        if cx != prev_x or cy != prev_y or cz != prev_z:
+            k = 0
+            for ix in range(cx - span, cx + span + 1):
+                for iy in range(cy - span, cy + span + 1):
+                    for iz in range(cz - span, cz + span + 1):
+                        if ix < 0 or ix >= lim or iy < 0 or iy >= lim or iz < 0 or iz >= lim:
+                            nb[k] = -1
+                        else:
+                            nb[k] = _lookup(table_keys, table_cells, shift, _pack(ix, iy, iz))
+                        k += 1
+            prev_x = cx
+            prev_y = cy
+            prev_z = cz
+        acc[:] = 0
+        k = -1
+        for ix in range(cx - span, cx + span + 1):
+            lx = origin[0] + ix * a - eps
+            hx = lx + a + 2 * eps
+            dminx = max(lx - qx, 0.0, qx - hx)
+            dmaxx = max(qx - lx, hx - qx)
+            for iy in range(cy - span, cy + span + 1):
+                ly = origin[1] + iy * a - eps
+                hy = ly + a + 2 * eps
+                dminy = max(ly - qy, 0.0, qy - hy)
+                dmaxy = max(qy - ly, hy - qy)
+                for iz in range(cz - span, cz + span + 1):
+                    k += 1
+                    c = nb[k]
+                    if c < 0:
+                        continue
+                    lz = origin[2] + iz * a - eps
+                    hz = lz + a + 2 * eps
+                    dminz = max(lz - qz, 0.0, qz - hz)
+                    if dminx * dminx + dminy * dminy + dminz * dminz > r2:
+                        continue
+                    dmaxz = max(qz - lz, hz - qz)
+                    if dmaxx * dmaxx + dmaxy * dmaxy + dmaxz * dmaxz < r2:
+                        for t in range(ncols):  # the whole cell is within r
+                            acc[t] += cell_cols[c, t]
+                        continue
+                    for j in range(start[c], start[c + 1]):
+                        # scipy's order: point minus query, summed x, y, z
+                        d = sx[j] - qx
+                        s = d * d
+                        d = sy[j] - qy
+                        s += d * d
+                        d = sz[j] - qz
+                        s += d * d
+                        col = pcol[j]
+                        if s <= r2 and col >= 0:
+                            acc[col] += 1
+        for t in range(ncols):
+            out[i, t] = acc[t]
+
+
+@njit(cache=True)
+def _column_counts(start, pcol, ncols):
+    ncells = start.shape[0] - 1
+    out = np.zeros((ncells, ncols), np.int64)
+    for c in range(ncells):
+        for j in range(start[c], start[c + 1]):
+            if pcol[j] >= 0:
+                out[c, pcol[j]] += 1
+    return out
+
+
+@njit(cache=True)
+def _bounds(pts):
+    lo = pts[0].copy()
+    hi = pts[0].copy()
+    for i in range(pts.shape[0]):
+        for a in range(3):
+            v = pts[i, a]
+            if v < lo[a]:
+                lo[a] = v
+            if v > hi[a]:
+                hi[a] = v
+    return lo, hi
+
+
+@njit(cache=True)
+def _group_ids(sizes):
+    out = np.empty(sizes.sum(), np.int64)
+    at = 0
+    for g in range(sizes.shape[0]):
+        out[at:at + sizes[g]] = g
+        at += sizes[g]
+    return out
 
 
 class RadiusIndex:
@@ -420,8 +555,8 @@ class RadiusIndex:
         # half-radius cells: dense neighbourhoods are mostly whole cells, counted at once
         self._inv_cell = 2.0 / (self.radius * _CELL_MARGIN)
         if self.n:
-            lo = pts.min(axis=0)
-            span = (pts.max(axis=0) - lo) * self._inv_cell
+            lo, hi = _bounds(pts)
+            span = (hi - lo) * self._inv_cell
             if np.any(span > _AXIS_CELLS - 3):
                 raise ValueError(f"cloud spans {np.max(span):.0f} cells an axis; the grid "
                                  f"holds {_AXIS_CELLS - 3} (radius {self.radius} m)")
@@ -429,10 +564,22 @@ class RadiusIndex:
             self._origin = lo - 2.0 / self._inv_cell
         else:
             self._origin = np.zeros(3)
-        (self._keys, self._cells, self._shift, self._start, self._sxyz,
+        (self._keys, self._cells, self._shift, self._start, self._sx, self._sy, self._sz,
          self._sgroup) = _build_grid(pts, np.ascontiguousarray(groups), self._origin, self._inv_cell)
-        self._all_counts = np.diff(self._start)
+        self._all_counts = (np.diff(self._start), np.ones(self.n, np.uint8))
         self._mask_counts: dict = {}
+
+    @classmethod
+    def from_clouds(cls, clouds: list, radius: float) -> "RadiusIndex":
+        """One index over several clouds (N_k, 3); the group of a point is its cloud's
+        position in the list."""
+        sizes = np.array([len(c) for c in clouds], np.int64)
+        pts = np.empty((int(sizes.sum()), 3), np.float64)
+        at = 0
+        for c in clouds:
+            pts[at:at + len(c)] = c
+            at += len(c)
+        return cls(pts, radius, _group_ids(sizes))
 
     def count(self, queries: np.ndarray, group_mask: np.ndarray | None = None) -> np.ndarray:
         """Points within ``radius`` of each query (distance <= r counts).
@@ -459,15 +606,47 @@ class RadiusIndex:
             key = mask.tobytes()
             if key not in self._mask_counts:
                 # a handful of masks per index (one per traversal of each origin frame)
-                if len(self._mask_counts) >= 16:
+                if len(self._mask_counts) >= 4:
                     self._mask_counts.clear()
-                self._mask_counts[key] = _masked_cell_counts(self._start, self._sgroup, mask)
-            cell_counts = self._mask_counts[key]
+                self._mask_counts[key] = _masked_counts(self._start, self._sgroup, mask)
+            cell_counts, weight = self._mask_counts[key]
         else:
-            mask = np.ones(1, np.bool_)
-            cell_counts = self._all_counts
+            cell_counts, weight = self._all_counts
         order = _query_order(q, self._origin, self._inv_cell)
         _count_kernel(q, order, self._origin, self._inv_cell, self._keys, self._cells, self._shift,
-                      self._start, cell_counts, self._sxyz, self._sgroup, mask, use_mask,
+                      self._start, cell_counts, self._sx, self._sy, self._sz, weight,
                       self.radius * self.radius, out)
+        return out
+
+    def count_columns(self, queries: np.ndarray, group_column: np.ndarray, n_columns: int) -> np.ndarray:
+        """Counts for several disjoint sets of groups in one pass (one a traversal).
+
+        Parameters
+        ----------
+        queries : ndarray of shape (M, 3)
+        group_column : ndarray of shape (n_groups,) of int
+            The column each group counts in, -1 for none.
+        n_columns : int
+
+        Returns
+        -------
+        ndarray of shape (M, n_columns), int64
+            ``out[:, t] == count(queries, group_column == t)``; the neighbourhood of each
+            query is visited once for all columns.
+        """
+        q = np.ascontiguousarray(np.asarray(queries, np.float64).reshape(-1, 3))
+        out = np.zeros((len(q), int(n_columns)), np.int64)
+        if not len(q) or not self.n or not n_columns:
+            return out
+        gc = np.full(max(self.n_groups, 1), -1, np.int64)
+        given = np.asarray(group_column, np.int64).reshape(-1)
+        gc[:min(len(given), len(gc))] = given[:len(gc)]
+        if gc.max() >= n_columns:
+            raise ValueError(f"group_column has a column >= n_columns ({n_columns})")
+        pcol = np.ascontiguousarray(gc[self._sgroup].astype(np.int8 if n_columns < 127 else np.int64))
+        cell_cols = _column_counts(self._start, pcol, int(n_columns))
+        order = _query_order(q, self._origin, self._inv_cell)
+        _count_cols_kernel(q, order, self._origin, self._inv_cell, self._keys, self._cells, self._shift,
+                           self._start, cell_cols, self._sx, self._sy, self._sz, pcol,
+                           self.radius * self.radius, out)
         return out
