@@ -120,3 +120,18 @@ def test_interrupted_run_leaves_no_dataset(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         G.generate(tmp_path / "raw", workers=1, progress=False, **SMALL)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_worker_caches_never_leak_between_datasets(tmp_path):
+    """Two datasets with the same seed but other traffic built in one process: the second
+    one's scans must be those a fresh process casts (worker caches key on content)."""
+    generate(tmp_path / "first", seed=5, workers=1, progress=False, **SMALL)
+    inline = generate(tmp_path / "second", seed=5, workers=1, progress=False, parked_fraction=0.9, **SMALL)
+    import subprocess
+    import sys
+
+    # a new interpreter (forked workers would inherit this process's caches)
+    code = (f"from modest_bench.synth import generate; generate({str(tmp_path / 'fresh')!r}, seed=5, workers=1, "
+            f"progress=False, parked_fraction=0.9, **{SMALL!r})")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=300)
+    assert _digest(inline) == _digest(tmp_path / "fresh")

@@ -10,6 +10,7 @@ seed, so the result does not depend on the number of workers.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -195,6 +196,12 @@ def frame_jobs(p: Plan, seq: Sequence, out: Path, file_of):
     x, y, z, yaw = a.poses(d, 0.0)
     fixed = ([a.category[i] for i in still], np.stack([x[still], y[still], z[still], yaw[still]], 1),
              a.size[still], refl[still])
+    # the worker-side cache key is the content itself, so two datasets built in one
+    # process (other preset, same seed) never share a drive's parked cars by mistake
+    digest = hashlib.sha1("|".join(fixed[0]).encode())
+    for arr in fixed[1:]:
+        digest.update(np.ascontiguousarray(arr, np.float64).tobytes())
+    fixed_key = (p.fmt, p.seed, seq.district, digest.hexdigest())
     jobs, candidates = [], []
     for sc in seq.scans:
         x, y, z, yaw = a.poses(d, sc.t)
@@ -204,7 +211,7 @@ def frame_jobs(p: Plan, seq: Sequence, out: Path, file_of):
         cand = np.flatnonzero(dist < p.cfg.annotate_range) if sc.keyframe else np.zeros(0, np.int64)
         pose = np.stack([x, y, z, yaw], 1)
         jobs.append(FrameJob(fmt=p.fmt, seed=p.seed, district=seq.district, spec=spec, sensor_true=sensor_true,
-                             fixed_key=(p.fmt, p.seed, seq.index),
+                             fixed_key=fixed_key,
                              fixed=fixed, moving=([a.category[i] for i in moving], pose[moving], a.size[moving],
                                                   refl[moving]),
                              cand_poses=pose[cand], cand_sizes=a.size[cand],
