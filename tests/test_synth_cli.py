@@ -135,3 +135,32 @@ def test_worker_caches_never_leak_between_datasets(tmp_path):
             f"progress=False, parked_fraction=0.9, **{SMALL!r})")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=300)
     assert _digest(inline) == _digest(tmp_path / "fresh")
+
+
+def test_configurable_mounting_is_written_and_consistent(tmp_path):
+    """A LiDAR mounted 2.5 m up and turned 90 deg: the calibration says so, the ground
+    lies 2.5 m below the sensor, and the SDK still counts num_lidar_pts in the boxes."""
+    import numpy as np
+    from lyft_dataset_sdk.lyftdataset import LyftDataset
+    from lyft_dataset_sdk.utils.data_classes import LidarPointCloud
+    from lyft_dataset_sdk.utils.geometry_utils import points_in_box
+    from pyquaternion import Quaternion
+
+    small = dict(SMALL, beams=32)
+    out = generate(tmp_path / "raw", seed=2, workers=1, progress=False, mount_height=2.5, mount_yaw_deg=90.0,
+                   **small)
+    meta = json.loads((out / "synth.json").read_text())
+    db = LyftDataset(data_path=out, json_path=out / meta["tables"], verbose=False)
+    cs = next(c for c in db.calibrated_sensor if c["camera_intrinsic"] == [])
+    assert cs["translation"][2] == 2.5
+    assert abs(Quaternion(cs["rotation"]).yaw_pitch_roll[0] - np.pi / 2) < 1e-9
+    n = 0
+    for sample in db.sample[::4]:
+        path, boxes, _ = db.get_sample_data(sample["data"]["LIDAR_TOP"])
+        pts = LidarPointCloud.from_file(Path(path)).points[:3]
+        r = np.hypot(pts[0], pts[1])
+        assert -2.65 < np.median(pts[2, (r > 5) & (r < 9)]) < -2.35
+        for b in boxes:
+            assert abs(int(points_in_box(b, pts).sum()) - db.get("sample_annotation", b.token)["num_lidar_pts"]) <= 1
+            n += 1
+    assert n > 20

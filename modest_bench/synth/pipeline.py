@@ -87,7 +87,9 @@ def generate(out, preset: str = "tiny", fmt: str = "lyft", seed: int = 0, overwr
                 "districts": [{"index": i, "centre_xy": list(c)} for i, c in enumerate(DISTRICTS[fmt])],
                 "split_rule": ({"axis": "y", "cutoff": 1700.0} if fmt == "lyft" else {"axis": "x", "cutoff": 1500.0}),
                 "lidar": {"beams": lidar.beams, "elevation_deg": list(lidar.elevation_deg),
-                          "azimuth_res_deg": lidar.azimuth_res_deg, "rays_per_scan": lidar.rays_per_scan},
+                          "azimuth_res_deg": lidar.azimuth_res_deg, "rays_per_scan": lidar.rays_per_scan,
+                          "mount": cfg.lidar_mount(fmt), "range_noise": lidar.range_noise,
+                          "max_range": lidar.max_range},
                 "counts": stats, "config": cfg.to_dict()}
         (tmp / MARKER).write_text(json.dumps(meta, indent=2) + "\n")
     return out

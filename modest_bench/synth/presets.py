@@ -52,6 +52,9 @@ class SynthConfig:
     routes : routes per district (stretches of the ring, spread around it)
     ego_speed : (min, max) ego speed, m/s
     beams, elevation_deg, azimuth_res_deg : LiDAR; None = the format's real sensor
+    mount_height : LiDAR height above the ground, metres; None = the real car's
+    mount_yaw_deg : LiDAR rotation about the ego z axis, degrees (replaces the real
+        mounting rotation, tilt included); None = the real car's (Lyft 180, nuScenes -90)
     max_range, range_noise, dropout : LiDAR, metres / metres / probability
     sweep_hz : nuScenes sweep rate (keyframes at 2 Hz are part of it); real: 20
     loc_noise : localization noise (standard deviation per axis), metres
@@ -70,6 +73,8 @@ class SynthConfig:
     beams: int | None = None
     elevation_deg: tuple | None = None
     azimuth_res_deg: float | None = None
+    mount_height: float | None = None
+    mount_yaw_deg: float | None = None
     max_range: float = 120.0
     range_noise: float = 0.02
     dropout: float = 0.03
@@ -89,6 +94,20 @@ class SynthConfig:
                          azimuth_res_deg=self.azimuth_res_deg or az, max_range=self.max_range,
                          fade_start=min(100.0, 0.85 * self.max_range), range_noise=self.range_noise,
                          dropout=self.dropout)
+
+    def lidar_mount(self, fmt: str) -> dict:
+        """LIDAR_TOP sensor -> ego: ``{"translation": [x, y, z], "rotation": [w, x, y, z]}``."""
+        import math
+
+        m = LIDAR_MOUNT[fmt]
+        t = list(m["translation"])
+        if self.mount_height is not None:
+            t[2] = float(self.mount_height)
+        q = list(m["rotation"])
+        if self.mount_yaw_deg is not None:
+            a = math.radians(self.mount_yaw_deg) / 2
+            q = [math.cos(a), 0.0, 0.0, math.sin(a)]
+        return {"translation": t, "rotation": q}
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -142,6 +161,10 @@ def _validate(cfg: SynthConfig) -> None:
     check("azimuth_res_deg", cfg.azimuth_res_deg is None or (is_num(cfg.azimuth_res_deg)
                                                             and 0.05 <= cfg.azimuth_res_deg <= 10),
           "a float in [0.05, 10]")
+    check("mount_height", cfg.mount_height is None or (is_num(cfg.mount_height) and 0.3 <= cfg.mount_height <= 5),
+          "a float in [0.3, 5] m")
+    check("mount_yaw_deg", cfg.mount_yaw_deg is None or (is_num(cfg.mount_yaw_deg)
+                                                        and -360 <= cfg.mount_yaw_deg <= 360), "degrees in [-360, 360]")
     check("max_range", is_num(cfg.max_range) and 10 <= cfg.max_range <= 500, "a float in [10, 500]")
     check("range_noise", is_num(cfg.range_noise) and 0 <= cfg.range_noise <= 1, "a float in [0, 1]")
     check("dropout", is_num(cfg.dropout) and 0 <= cfg.dropout < 1, "a float in [0, 1)")

@@ -140,8 +140,9 @@ def plan(cfg: PR.SynthConfig, fmt: str, seed: int) -> Plan:
     return Plan(fmt=fmt, seed=seed, cfg=cfg, districts=districts, sequences=sequences)
 
 
-def sensor_to_ego(fmt: str) -> np.ndarray:
-    m = PR.LIDAR_MOUNT[fmt]
+def sensor_to_ego(cfg: PR.SynthConfig, fmt: str) -> np.ndarray:
+    """(4, 4) LIDAR_TOP -> ego of the configured mounting."""
+    m = cfg.lidar_mount(fmt)
     return transform(quat_to_matrix(m["rotation"]), m["translation"])
 
 
@@ -185,7 +186,7 @@ def frame_jobs(p: Plan, seq: Sequence, out: Path, file_of):
         annotation candidates (empty for sweeps)
     """
     spec = p.cfg.lidar(p.fmt)
-    s2e = sensor_to_ego(p.fmt)
+    s2e = sensor_to_ego(p.cfg, p.fmt)
     d = p.districts[seq.district]
     a = seq.actors
     rng = np.random.default_rng([p.seed, 7300, seq.index])

@@ -17,7 +17,6 @@ import numpy as np
 
 from .camera import CAMERA
 from .poses import matrix_to_quat, yaw_quat
-from .presets import LIDAR_MOUNT
 
 
 @dataclass(frozen=True)
@@ -102,7 +101,7 @@ def build_tables(plan, spec: FormatSpec, results) -> tuple:
         t["log"].append({"token": log_token, **spec.log_record(seq, log_name)})
         scene_token = tok("scene", seq.index)
         cs_lidar, cs_cam = tok("calibrated_sensor", seq.index, "LIDAR_TOP"), tok("calibrated_sensor", seq.index, "CAM_FRONT")
-        m = LIDAR_MOUNT[plan.fmt]
+        m = cfg.lidar_mount(plan.fmt)
         t["calibrated_sensor"] += [
             {"token": cs_lidar, "sensor_token": lidar_sensor, "translation": list(m["translation"]),
              "rotation": list(m["rotation"]), "camera_intrinsic": []},
