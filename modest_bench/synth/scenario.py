@@ -79,12 +79,13 @@ def _static_caster(fmt: str, seed: int, index: int):
     return RayCaster(d.vertices, d.faces), d.reflectivity
 
 
-def ego_pose(d: District, s: float, offset: float, direction: int) -> np.ndarray:
+def ego_pose(d: District, s: float, offset: float, direction: int, drift: float = 0.0) -> np.ndarray:
     """(4, 4) ego -> local pose on the road at arc length ``s``, lateral ``offset``:
-    the ego origin sits on the ground, tilted with the terrain."""
+    the ego origin sits on the ground, tilted with the terrain; ``drift`` (radians) turns
+    the car off the lane's heading (it steers while it wanders in its lane)."""
     x, y, h = d.ring.point(np.array([s]), np.array([offset]))
     x, y, h = float(x[0]), float(y[0]), float(h[0])
-    yaw = h + (np.pi if direction < 0 else 0.0)
+    yaw = h + (np.pi if direction < 0 else 0.0) + drift
     gx, gy = d.ground.gradient(x, y)
     g_fwd = float(gx * np.cos(yaw) + gy * np.sin(yaw))
     g_left = float(-gx * np.sin(yaw) + gy * np.cos(yaw))
@@ -121,13 +122,17 @@ def plan(cfg: PR.SynthConfig, fmt: str, seed: int) -> Plan:
                 day += 1 + int(r.integers(0, 3))
                 t0 = EPOCH[fmt] + seq.day * 86400 + int(r.integers(8 * 3600, 18 * 3600))
                 bias = r.normal(0.0, cfg.loc_noise, 3) * np.array([1.0, 1.0, 0.5])
-                wander_amp, wander_T, wander_ph = float(r.uniform(0.05, 0.3)), float(r.uniform(8, 20)), float(r.uniform(0, WRAP))
+                wander_amp, wander_T = float(r.uniform(0.05, 0.3)), float(r.uniform(8, 20))
+                wander_ph = float(r.uniform(0, WRAP))
                 n_scans = (n_kf - 1) * per_kf + 1
                 for i in range(n_scans):
                     t = i / scan_hz
                     s = s0 + direction * speed * t
-                    offset = -direction * LANE_CENTRES[0] + wander_amp * np.sin(WRAP * t / wander_T + wander_ph)
-                    true = ego_pose(d, s, offset, direction)
+                    phase = WRAP * t / wander_T + wander_ph
+                    offset = -direction * LANE_CENTRES[0] + wander_amp * np.sin(phase)
+                    # heading follows the wander: lateral speed over forward speed
+                    drift = direction * np.arctan(wander_amp * WRAP / wander_T * np.cos(phase) / speed)
+                    true = ego_pose(d, s, offset, direction, float(drift))
                     # localization noise: a per-drive bias plus per-scan jitter, a few cm
                     noise_t = bias + r.normal(0.0, cfg.loc_noise / 3, 3) * np.array([1.0, 1.0, 0.5])
                     noise_r = rot_zyx(float(r.normal(0.0, cfg.loc_noise * 0.02)), 0.0, 0.0)
