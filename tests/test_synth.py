@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from modest_bench.synth import make_config
+from modest_bench.synth.meshes import CLUTTER
 from modest_bench.synth.scenario import cast_frame, frame_jobs, plan
 
 
@@ -150,7 +151,7 @@ def test_objects_points_lie_in_their_boxes(fmt, lyft, nusc, tiny_lyft_raw, tiny_
     raw = tiny_lyft_raw if fmt == "lyft" else tiny_nuscenes_raw
     db, load, points_in_box = _sdk(fmt, lyft, nusc)
     p = plan(make_config("tiny"), fmt, 0)
-    seen = inside = 0
+    seen = inside = clutter_seen = 0
     for seq in p.sequences[::3]:
         scene = db.scene[seq.index]
         sd_tokens = []
@@ -167,15 +168,22 @@ def test_objects_points_lie_in_their_boxes(fmt, lyft, nusc, tiny_lyft_raw, tiny_
             written = load(raw / sd["filename"]).points[:3].T
             np.testing.assert_array_equal(written, pts.astype(np.float32))
             _, boxes, _ = db.get_sample_data(sd_tokens[i])
+            shapes = list(jobs[i].fixed[0]) + list(jobs[i].moving[0])
             for obj in np.unique(source[source >= 0]):
                 mine = pts[source == obj]
                 if len(mine) < 10 or np.linalg.norm(mine, axis=1).mean() > 90:
+                    continue
+                if fmt == "lyft" and shapes[obj] in CLUTTER:
+                    # movable clutter is no Lyft class: it has no box, and must have none
+                    assert max((points_in_box(b, mine.T).mean() for b in boxes), default=0.0) < 0.5
+                    clutter_seen += 1
                     continue
                 seen += 1
                 best = max((points_in_box(b, mine.T).mean() for b in boxes), default=0.0)
                 inside += best >= 0.95
     assert seen > 50
     assert inside >= 0.97 * seen, (inside, seen)
+    assert fmt == "nuscenes" or clutter_seen > 0
 
 
 def _scene_tracks(db):

@@ -46,7 +46,8 @@ SPEC = FormatSpec(
     name="lyft",
     tables_dir=TABLES_DIR,
     categories=CATEGORIES,
-    category_of={c: c for c, _ in CATEGORIES},
+    # clutter (bins, cones, barriers) is not in Lyft's taxonomy, so it stays unannotated
+    category_of={c: c for c, _ in CATEGORIES if c != "animal"},
     attributes=ATTRIBUTES,
     attribute_of=_attribute,
     visibility_token="",

@@ -15,6 +15,9 @@ import numpy as np
 # dataset's category names).
 SHAPES = ("car", "truck", "bus", "other_vehicle", "emergency_vehicle", "pedestrian",
           "bicycle", "motorcycle")
+# Movable clutter that changes between traversals but is no mobile-object class (wheelie
+# bins, traffic cones, road barriers): it makes seeds imperfect, as in real logs.
+CLUTTER = ("trash_bin", "traffic_cone", "barrier")
 
 
 def box(lo, hi):
@@ -147,6 +150,17 @@ def object_mesh(shape: str, l: float, w: float, h: float):
         if shape == "motorcycle":
             parts.append(box([-0.25 * l, -0.18, wheel_r - 0.1], [0.25 * l, 0.18, wheel_r + 0.35]))
         return merge(parts)
+    if shape == "trash_bin":
+        return merge([box([-hl, -hw, 0.05], [hl - 0.03, hw - 0.03, h - 0.06]),      # body
+                      box([-hl, -hw + 0.03, h - 0.06], [hl, hw, h]),               # lid
+                      cylinder(-hl + 0.1, 0.0, 0.0, 0.1, 0.05, 4)])                 # wheel
+    if shape == "traffic_cone":
+        return merge([box([-hl, -hw, 0.0], [hl, hw, 0.04]),
+                      cylinder(0.0, 0.0, 0.04, 0.55 * h, 0.4 * min(l, w), 8),
+                      cylinder(0.0, 0.0, 0.55 * h, h, 0.2 * min(l, w), 8)])
+    if shape == "barrier":
+        return merge([box([-hl, -hw, 0.0], [-hl + 0.08, hw, h - 0.3]), box([hl - 0.08, -hw, 0.0], [hl, hw, h - 0.3]),
+                      box([-hl, -0.04, h - 0.3], [hl, 0.04, h])])
     raise ValueError(f"unknown object shape {shape!r}")
 
 

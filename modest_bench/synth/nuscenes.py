@@ -41,13 +41,17 @@ CATEGORIES = (
 CATEGORY_OF = {"car": "vehicle.car", "other_vehicle": "vehicle.car", "truck": "vehicle.truck",
                "bus": "vehicle.bus.rigid", "emergency_vehicle": "vehicle.emergency.police",
                "pedestrian": "human.pedestrian.adult", "bicycle": "vehicle.bicycle",
-               "motorcycle": "vehicle.motorcycle"}
+               "motorcycle": "vehicle.motorcycle",
+               # movable clutter nuScenes labels (Lyft does not); wheelie bins it does not
+               "traffic_cone": "movable_object.trafficcone", "barrier": "movable_object.barrier"}
 
 ATTRIBUTES = ("vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider", "cycle.without_rider",
               "pedestrian.sitting_lying_down", "pedestrian.standing", "pedestrian.moving")
 
 
 def _attribute(category, moving, parked):
+    if category in ("traffic_cone", "barrier"):
+        return None
     if category == "pedestrian":
         return "pedestrian.moving" if moving else "pedestrian.standing"
     if category in ("bicycle", "motorcycle"):

@@ -59,7 +59,8 @@ class SynthConfig:
     sweep_hz : nuScenes sweep rate (keyframes at 2 Hz are part of it); real: 20
     loc_noise : localization noise (standard deviation per axis), metres
     vehicle_density, parked_fraction, pedestrian_density, standing_density,
-    cyclist_density : traffic (see traffic.draw_actors)
+    cyclist_density, clutter_density, cone_fraction : traffic and movable clutter (see
+        traffic.draw_actors)
     annotate_range : annotate objects within this distance of the LiDAR, metres
     min_annotation_points : annotate only objects hit by at least this many points
     """
@@ -85,6 +86,8 @@ class SynthConfig:
     pedestrian_density: float = 1.5
     standing_density: float = 0.6
     cyclist_density: float = 0.4
+    clutter_density: float = 0.8
+    cone_fraction: float = 0.05
     annotate_range: float = 100.0
     min_annotation_points: int = 1
 
@@ -177,5 +180,5 @@ def _validate(cfg: SynthConfig) -> None:
     check("min_annotation_points", isinstance(cfg.min_annotation_points, int) and cfg.min_annotation_points >= 0,
           "an int >= 0")
     for name in ("vehicle_density", "parked_fraction", "pedestrian_density", "standing_density",
-                 "cyclist_density"):
+                 "cyclist_density", "clutter_density", "cone_fraction"):
         check(name, is_num(getattr(cfg, name)) and getattr(cfg, name) >= 0, "a float >= 0")

@@ -116,7 +116,8 @@ def plan(cfg: PR.SynthConfig, fmt: str, seed: int) -> Plan:
                 actors = draw_actors(d, r, ego_s0=s0, ego_direction=direction, ego_speed=speed,
                                      vehicle_density=cfg.vehicle_density, parked_fraction=cfg.parked_fraction,
                                      pedestrian_density=cfg.pedestrian_density,
-                                     standing_density=cfg.standing_density, cyclist_density=cfg.cyclist_density)
+                                     standing_density=cfg.standing_density, cyclist_density=cfg.cyclist_density,
+                                     clutter_density=cfg.clutter_density, cone_fraction=cfg.cone_fraction)
                 seq = Sequence(index=len(sequences), district=di, route=route, direction=direction, day=day,
                                ego_s0=s0, ego_speed=speed, actors=actors)
                 day += 1 + int(r.integers(0, 3))
@@ -152,7 +153,8 @@ def sensor_to_ego(cfg: PR.SynthConfig, fmt: str) -> np.ndarray:
 
 
 # Per-category reflectivity (paint, clothes)
-_REFL = {"pedestrian": (0.25, 0.45), "bicycle": (0.3, 0.5), "motorcycle": (0.4, 0.7)}
+_REFL = {"pedestrian": (0.25, 0.45), "bicycle": (0.3, 0.5), "motorcycle": (0.4, 0.7), "trash_bin": (0.2, 0.4),
+         "traffic_cone": (0.6, 0.95), "barrier": (0.6, 0.95)}
 
 
 @dataclass

@@ -26,7 +26,7 @@ class FormatSpec:
     name: str
     tables_dir: str
     categories: tuple            # ((name, description), ...) of the category table
-    category_of: dict            # synth category -> dataset category name
+    category_of: dict            # synth category -> dataset category name (absent: not annotated)
     attributes: tuple            # names of the attribute table
     attribute_of: Callable       # (synth category, moving: bool, parked: bool) -> attribute name
     visibility_token: str        # written into every annotation
@@ -156,8 +156,8 @@ def build_tables(plan, spec: FormatSpec, results) -> tuple:
             centre = np.stack([x, y, z + a.size[:, 2] / 2], 1) @ fix[:3, :3].T + fix[:3, 3]
             yaw = yaw + np.arctan2(fix[1, 0], fix[0, 0])
             for j, k in enumerate(near):
-                if counts[j] < cfg.min_annotation_points:
-                    continue
+                if counts[j] < cfg.min_annotation_points or a.category[k] not in spec.category_of:
+                    continue  # unseen, or clutter this dataset's taxonomy does not label
                 l, w, h = (float(v) for v in a.size[k])
                 moving = a.speed[k] > 0
                 attr = spec.attribute_of(a.category[k], moving, not moving and a.category[k] != "pedestrian")

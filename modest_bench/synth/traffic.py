@@ -42,6 +42,14 @@ def object_size(category: str, rng) -> tuple:
         return float(u(1.6, 1.9)), float(u(0.55, 0.75)), float(u(1.6, 1.85))
     if category == "motorcycle":
         return float(u(1.9, 2.3)), float(u(0.7, 0.9)), float(u(1.4, 1.7))
+    if category == "trash_bin":
+        a, b = float(u(0.55, 0.75)), float(u(0.55, 0.75))
+        return max(a, b), min(a, b), float(u(0.95, 1.15))
+    if category == "traffic_cone":
+        d = float(u(0.38, 0.45))
+        return d, d, float(u(0.55, 0.8))
+    if category == "barrier":
+        return float(u(1.2, 2.0)), float(u(0.3, 0.5)), float(u(0.9, 1.1))
     raise ValueError(category)
 
 
@@ -99,7 +107,8 @@ def _fill_lane(rng, perimeter, density, min_gap, categories, keep_out=None):
 
 def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int, ego_speed: float,
                 vehicle_density: float = 1.2, parked_fraction: float = 0.45, pedestrian_density: float = 1.5,
-                standing_density: float = 0.6, cyclist_density: float = 0.4) -> Actors:
+                standing_density: float = 0.6, cyclist_density: float = 0.4, clutter_density: float = 0.8,
+                cone_fraction: float = 0.05) -> Actors:
     """Draw the mobile objects of one traversal.
 
     Parameters
@@ -113,6 +122,12 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
     pedestrian_density : walking pedestrians per 100 m of each sidewalk band
     standing_density : standing pedestrians per 100 m of each side (near walls, bushes)
     cyclist_density : cyclists per 100 m of each bike lane
+    clutter_density : bins and barriers per 100 m of each side, among the standing people
+    cone_fraction : share of the empty parking slots holding cones or a barrier
+
+    Clutter (meshes.CLUTTER) changes between traversals like the mobile objects, but it is
+    no mobile-object class: each format's writer annotates it only if its taxonomy has
+    it (nuScenes cones and barriers), never as a mobile object.
     """
     P = district.ring.perimeter
     rows = []  # (category, (l, w, h), s0, offset, direction, speed, yaw_jitter, persistent)
@@ -140,8 +155,11 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
             if pside == side:
                 rows.append((shape, (l, w, h), s, side * W.PARKING, -side, 0.0, jitter, True))
                 taken.add(int(s // W.PARKING_SLOT))
+        empty = set()
         for k in range(district.parking_slots):
             if k in taken or rng.random() >= parked_fraction:
+                if k not in taken:
+                    empty.add(k)
                 continue
             cat = "other_vehicle" if rng.random() < 0.12 else "car"
             l, w, h = object_size(cat, rng)
@@ -156,9 +174,29 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
             speed = float(rng.uniform(0.9, 1.6))
             for cat, size, s in _fill_lane(rng, P, pedestrian_density, 0.8, lambda r: "pedestrian"):
                 rows.append((cat, size, s, side * offset, direction, speed, 0.0, False))
-        for cat, size, s in _fill_lane(rng, P, standing_density, 0.5, lambda r: "pedestrian"):
+        share = standing_density / max(standing_density + clutter_density, 1e-9)
+
+        def standing(r):
+            if r.random() < share:
+                return "pedestrian"
+            return "trash_bin" if r.random() < 0.7 else "barrier"
+
+        for cat, size, s in _fill_lane(rng, P, standing_density + clutter_density, 0.5, standing):
             off = side * float(rng.uniform(*W.STANDING))
-            rows.append((cat, size, s, off, 1, 0.0, float(rng.uniform(-np.pi, np.pi)), False))
+            turn = float(rng.uniform(-np.pi, np.pi)) if cat == "pedestrian" else float(rng.normal(0, 0.1))
+            rows.append((cat, size, s, off, 1, 0.0, turn, False))
+        for k in sorted(empty):
+            if rng.random() >= 2 * cone_fraction:
+                continue
+            if rng.random() < 0.5:  # a row of cones along the slot
+                for u in np.linspace(-2.2, 2.2, int(rng.integers(2, 5))):
+                    size = object_size("traffic_cone", rng)
+                    rows.append(("traffic_cone", size, (k + 0.5) * W.PARKING_SLOT + u,
+                                 side * (W.PARKING + float(rng.uniform(-0.6, 0.6))), 1, 0.0, 0.0, False))
+            else:
+                size = object_size("barrier", rng)
+                rows.append(("barrier", size, (k + 0.5) * W.PARKING_SLOT, side * W.PARKING, 1, 0.0,
+                             float(rng.normal(0, 0.05)), False))
     return Actors(category=[r[0] for r in rows], size=np.array([r[1] for r in rows], np.float64).reshape(-1, 3),
                   s0=np.array([r[2] for r in rows], np.float64), offset=np.array([r[3] for r in rows], np.float64),
                   direction=np.array([r[4] for r in rows], np.float64),
