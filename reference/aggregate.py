@@ -12,10 +12,11 @@ Two implementations:
 * the fast path keeps every cloud in **world** coordinates, so one index serves every
   origin frame that looks at the same scans. :class:`ScanCache` keeps per-scan world
   clouds (an LRU keyed by the scan id and the files' stat), and :class:`RadiusIndex` is a
-  hashed uniform voxel grid (cell a hair larger than the radius) over the union of the
-  scans of one sequence, every point tagged with the scan it came from; a query counts
-  only the scans of the traversal at hand (``group_mask``). Neighbouring origin frames of
-  a sequence select mostly the same scans, so one index is built for a run of them.
+  hashed uniform voxel grid (half-radius cells) over the union of every scan a run of
+  consecutive origin frames needs from one sequence, every point tagged with the scan
+  it came from; a query counts only the scans of its frame's traversal
+  (``group_mask``). Neighbouring origin frames of a sequence select mostly the same scans, so
+  one index is built for a run of them instead of one per frame and traversal.
 
 The count is exact: ``|p - q|^2 <= r^2`` computed in float64 in the order
 ``dx*dx + dy*dy + dz*dz``, which is how ``scipy.spatial.cKDTree.query_ball_point``
@@ -38,8 +39,8 @@ __all__ = ["load_scan", "scan_to_world", "aggregate_traversal", "ScanCache", "Ra
 #: bits per axis of a packed cell key; a grid spans at most 2**21 - 3 cells an axis
 _BITS = 21
 _AXIS_CELLS = (1 << _BITS) - 3
-#: the cell is this much larger than the radius, so that float rounding of the cell
-#: coordinates can never put two points within ``r`` more than one cell apart
+#: the cell is this much larger than r / 2, so that float rounding of the cell
+#: coordinates can never put two points within ``r`` more than two cells apart
 _CELL_MARGIN = 1.0 + 1e-7
 _EMPTY = -1
 
@@ -398,104 +399,6 @@ def _count_kernel(queries, order, origin, inv_cell, table_keys, table_cells, shi
 
 
 @njit(cache=True)
-def _count_cols_kernel(queries, order, origin, inv_cell, table_keys, table_cells, shift, start, cell_cols,
-                       sx, sy, sz, pcol, r2, out):
-    """Like _count_kernel for several point sets at once: point j counts in column
-    pcol[j] (-1: nowhere); cell_cols (ncells, T) are the per-column cell counts, out (M, T)."""
-    ncols = cell_cols.shape[1]
-    acc = np.zeros(ncols, np.int64)
-    lim = np.int64(1) << 21
-    a = 1.0 / inv_cell
-    # cells are widened by this much when deciding "wholly outside" / "wholly inside",
-    # far above the rounding of a point's cell assignment, so both decisions are safe
-    eps = 1e-7
-    span = 2  # a cell is half the radius: neighbours within two cells
-    width = 2 * span + 1
-    nb = np.full(width * width * width, -1, np.int64)
-    prev_x = np.int64(-1 << 40)
-    prev_y = prev_x
-    prev_z = prev_x
-    for ii in range(order.shape[0]):
-        i = order[ii]
-        qx = queries[i, 0]
-        qy = queries[i, 1]
-        qz = queries[i, 2]
-        fx = np.floor((qx - origin[0]) * inv_cell)
-        fy = np.floor((qy - origin[1]) * inv_cell)
-        fz = np.floor((qz - origin[2]) * inv_cell)
-        # far outside the grid (also keeps the float -> int conversion defined)
-        if not (-4.0 <= fx <= lim + 3.0 and -4.0 <= fy <= lim + 3.0 and -4.0 <= fz <= lim + 3.0):
-            continue
-        cx = np.int64(fx)
-        cy = np.int64(fy)
-        cz = np.int64(fz)
-        if cx != prev_x or cy != prev_y or cz != prev_z:
-            k = 0
-            for ix in range(cx - span, cx + span + 1):
-                for iy in range(cy - span, cy + span + 1):
-                    for iz in range(cz - span, cz + span + 1):
-                        if ix < 0 or ix >= lim or iy < 0 or iy >= lim or iz < 0 or iz >= lim:
-                            nb[k] = -1
-                        else:
-                            nb[k] = _lookup(table_keys, table_cells, shift, _pack(ix, iy, iz))
-                        k += 1
-            prev_x = cx
-            prev_y = cy
-            prev_z = cz
-        acc[:] = 0
-        k = -1
-        for ix in range(cx - span, cx + span + 1):
-            lx = origin[0] + ix * a - eps
-            hx = lx + a + 2 * eps
-            dminx = max(lx - qx, 0.0, qx - hx)
-            dmaxx = max(qx - lx, hx - qx)
-            for iy in range(cy - span, cy + span + 1):
-                ly = origin[1] + iy * a - eps
-                hy = ly + a + 2 * eps
-                dminy = max(ly - qy, 0.0, qy - hy)
-                dmaxy = max(qy - ly, hy - qy)
-                for iz in range(cz - span, cz + span + 1):
-                    k += 1
-                    c = nb[k]
-                    if c < 0:
-                        continue
-                    lz = origin[2] + iz * a - eps
-                    hz = lz + a + 2 * eps
-                    dminz = max(lz - qz, 0.0, qz - hz)
-                    if dminx * dminx + dminy * dminy + dminz * dminz > r2:
-                        continue
-                    dmaxz = max(qz - lz, hz - qz)
-                    if dmaxx * dmaxx + dmaxy * dmaxy + dmaxz * dmaxz < r2:
-                        for t in range(ncols):  # the whole cell is within r
-                            acc[t] += cell_cols[c, t]
-                        continue
-                    for j in range(start[c], start[c + 1]):
-                        # scipy's order: point minus query, summed x, y, z
-                        d = sx[j] - qx
-                        s = d * d
-                        d = sy[j] - qy
-                        s += d * d
-                        d = sz[j] - qz
-                        s += d * d
-                        col = pcol[j]
-                        if s <= r2 and col >= 0:
-                            acc[col] += 1
-        for t in range(ncols):
-            out[i, t] = acc[t]
-
-
-@njit(cache=True)
-def _column_counts(start, pcol, ncols):
-    ncells = start.shape[0] - 1
-    out = np.zeros((ncells, ncols), np.int64)
-    for c in range(ncells):
-        for j in range(start[c], start[c + 1]):
-            if pcol[j] >= 0:
-                out[c, pcol[j]] += 1
-    return out
-
-
-@njit(cache=True)
 def _bounds(pts):
     lo = pts[0].copy()
     hi = pts[0].copy()
@@ -616,37 +519,4 @@ class RadiusIndex:
         _count_kernel(q, order, self._origin, self._inv_cell, self._keys, self._cells, self._shift,
                       self._start, cell_counts, self._sx, self._sy, self._sz, weight,
                       self.radius * self.radius, out)
-        return out
-
-    def count_columns(self, queries: np.ndarray, group_column: np.ndarray, n_columns: int) -> np.ndarray:
-        """Counts for several disjoint sets of groups in one pass (one a traversal).
-
-        Parameters
-        ----------
-        queries : ndarray of shape (M, 3)
-        group_column : ndarray of shape (n_groups,) of int
-            The column each group counts in, -1 for none.
-        n_columns : int
-
-        Returns
-        -------
-        ndarray of shape (M, n_columns), int64
-            ``out[:, t] == count(queries, group_column == t)``; the neighbourhood of each
-            query is visited once for all columns.
-        """
-        q = np.ascontiguousarray(np.asarray(queries, np.float64).reshape(-1, 3))
-        out = np.zeros((len(q), int(n_columns)), np.int64)
-        if not len(q) or not self.n or not n_columns:
-            return out
-        gc = np.full(max(self.n_groups, 1), -1, np.int64)
-        given = np.asarray(group_column, np.int64).reshape(-1)
-        gc[:min(len(given), len(gc))] = given[:len(gc)]
-        if gc.max() >= n_columns:
-            raise ValueError(f"group_column has a column >= n_columns ({n_columns})")
-        pcol = np.ascontiguousarray(gc[self._sgroup].astype(np.int8 if n_columns < 127 else np.int64))
-        cell_cols = _column_counts(self._start, pcol, int(n_columns))
-        order = _query_order(q, self._origin, self._inv_cell)
-        _count_cols_kernel(q, order, self._origin, self._inv_cell, self._keys, self._cells, self._shift,
-                           self._start, cell_cols, self._sx, self._sy, self._sz, pcol,
-                           self.radius * self.radius, out)
         return out

@@ -16,8 +16,9 @@ Two paths that agree (identical counts, scores to 1e-6):
   (:func:`~modest_bench.reference.aggregate.aggregate_traversal`), one
   ``scipy.spatial.cKDTree`` each, ``query_ball_point(return_length=True)``, and the
   entropy in NumPy;
-* fast: world-frame voxel grids (:class:`~modest_bench.reference.aggregate.RadiusIndex`)
-  built once per sequence for a run of consecutive origin frames, and a numba entropy.
+* fast: world-frame voxel grids (:class:`~modest_bench.reference.aggregate.RadiusIndex`),
+  one per traversal sequence over every scan a run of ``chunk`` consecutive origin
+  frames needs, built once for the run; a numba entropy.
 
 On disk (DESIGN.md): ``DATA/pp_score/ID.npy`` float32 (N,), aligned with
 ``velodyne/ID.bin``, and ``DATA/pp_score/manifest.json``::
@@ -68,8 +69,6 @@ MANIFEST = "manifest.json"
 #: one world-frame index per sequence serves this many consecutive origin frames: more
 #: frames share the build, but every extra frame adds its scans to the index
 DEFAULT_CHUNK = 8
-#: points of one shared index (~40 bytes each): 5 Lyft traversals of 36 scans fit
-DEFAULT_INDEX_POINTS = 30_000_000
 
 # per worker process: scans read once serve every chunk that needs them
 _SCAN_CACHE = ScanCache()
@@ -175,21 +174,17 @@ def pp_score_frame_reference(data: Dataset, frame_id: str, traversals, radius: f
     return pp_score_reference(counts).astype(np.float32)
 
 
-def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanCache | None = None,
-                         max_index_points: int = DEFAULT_INDEX_POINTS) -> dict:
+def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanCache | None = None) -> dict:
     """Fast PP scores of a run of origin frames that share their radius indexes.
 
-    One world-frame :class:`RadiusIndex` holds every scan any frame of the chunk needs
-    (of every traversal sequence, up to ``max_index_points`` points an index; more
-    sequences get more indexes), each point tagged with its scan; a frame's query then
-    visits each neighbourhood once and counts every traversal in its own column.
+    For each traversal sequence, one world-frame :class:`RadiusIndex` holds every scan of
+    that sequence that any frame of the chunk needs, each point tagged with its scan;
+    each frame then counts only the scans of its own traversal (``group_mask``).
 
     Parameters
     ----------
     chunk : list of (frame_id, list of Traversal)
     cache : ScanCache, optional
-    max_index_points : int
-        Memory bound of one index (about 40 bytes a point).
 
     Returns
     -------
@@ -201,49 +196,23 @@ def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanC
         xyz, pose = load_scan(data, fid)
         queries[fid] = scan_to_world(xyz, pose)
         counts[fid] = np.zeros((len(xyz), len(travs)), np.int64)
-    # every scan the chunk needs, by sequence, in order of first use
-    by_seq: dict = {}
-    roles = {}
+    # sequence -> the (frame, column, scans) that query it
+    uses: dict = {}
     for fid, travs in chunk:
-        for trav in travs:
-            seen = by_seq.setdefault(trav.sequence, {})
-            for s in trav.frames:
-                seen[s] = None
-                roles.setdefault(s, f"traversal {trav.sequence} of frame {fid}")
-    # sequences share an index while it stays under the point budget
-    batches, current, size = [], [], 0
-    for seq, scans in by_seq.items():
-        n = sum(cache.size(data, s, roles[s]) for s in scans)
-        if current and size + n > max_index_points:
-            batches.append(current)
-            current, size = [], 0
-        current.append(seq)
-        size += n
-    if current:
-        batches.append(current)
-    for seqs in batches:
-        scan_ids = [s for seq in seqs for s in by_seq[seq]]
+        for col, trav in enumerate(travs):
+            uses.setdefault(trav.sequence, []).append((fid, col, trav.frames))
+    for seq, jobs in uses.items():
+        scan_ids = list(dict.fromkeys(s for _, _, frames in jobs for s in frames))
         position = {s: i for i, s in enumerate(scan_ids)}
+        roles = {}
+        for fid, _, frames in jobs:
+            for s in frames:
+                roles.setdefault(s, f"traversal {seq} of frame {fid}")
         index = RadiusIndex.from_clouds([cache.world(data, s, roles[s]) for s in scan_ids], radius)
-        wanted = set(seqs)
-        for fid, travs in chunk:
-            cols = [c for c, t in enumerate(travs) if t.sequence in wanted]
-            if not cols:
-                continue
-            column = np.full(len(scan_ids), -1, np.int64)
-            overlap = False
-            for k, c in enumerate(cols):
-                pos = [position[s] for s in travs[c].frames]
-                overlap |= bool(np.any(column[pos] >= 0))
-                column[pos] = k
-            if overlap:
-                # two traversals of this frame share a scan: count them one by one
-                for c in cols:
-                    mask = np.zeros(len(scan_ids), bool)
-                    mask[[position[s] for s in travs[c].frames]] = True
-                    counts[fid][:, c] = index.count(queries[fid], mask)
-            else:
-                counts[fid][:, cols] = index.count_columns(queries[fid], column, len(cols))
+        for fid, col, frames in jobs:
+            mask = np.zeros(len(scan_ids), bool)
+            mask[[position[s] for s in frames]] = True
+            counts[fid][:, col] = index.count(queries[fid], None if mask.all() else mask)
         del index
     return {fid: pp_score_from_counts(counts[fid]).astype(np.float32) for fid, _ in chunk}
 

@@ -199,6 +199,15 @@ def test_group_mask_counts_only_those_scans():
         np.testing.assert_array_equal(index.count(q, m), want, err_msg=str(mask))
 
 
+def test_traversals_sharing_a_sequence_and_scans(world):
+    ds = Dataset(world)
+    f = ds.split("train")[0]
+    travs = list(ds.traversals[f])
+    travs[1] = Traversal("s1", travs[0].frames[:3] + travs[1].frames)  # shares 3 scans with t0
+    got = pp.pp_scores_chunk_fast(ds, [(f, travs)], 0.3, ScanCache())[f]
+    np.testing.assert_allclose(got, pp.pp_score_frame_reference(ds, f, travs, 0.3), atol=1e-6)
+
+
 def test_hand_worked_scores():
     counts = np.array([[4, 4, 4, 4],   # seen equally in every traversal -> 1
                        [9, 0, 0, 0],   # in one traversal only -> 0
