@@ -174,8 +174,10 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
     stats = {"boxes": n, "low_score": 0, "empty_or_pp": 0, "nms": 0, "kept": 0}
     if n == 0:
         return Labels.empty(), stats
-    scores = labels.score if labels.score is not None else np.zeros(n)
-    alive = scores >= min_score
+    if labels.score is None:  # unscored boxes: no score cut, NMS keeps file order
+        scores, alive = np.zeros(n), np.ones(n, bool)
+    else:
+        scores, alive = labels.score, labels.score >= min_score
     stats["low_score"] = int((~alive).sum())
     boxes = labels_to_lidar(labels, calib)
     decide = pseudo_label_keep if fast else pseudo_label_keep_reference
@@ -284,7 +286,8 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
     nms_iou : float
         BEV NMS threshold.
     min_score : float
-        Drop predictions scoring below this first (0 keeps all).
+        Drop predictions scoring below this first (0 keeps all; not applied to
+        prediction files without scores).
 
     Returns
     -------

@@ -270,3 +270,26 @@ def test_cli_pp_score(tmp_path, capsys):
     empty.mkdir()
     code, out, err = run_cli(["pp-score", "--data", str(empty)], capsys)
     assert code == 2 and "meta.json" in err
+
+
+def test_filter_frame_scores_and_order():
+    from modest_bench.reference.pseudo_labels import filter_frame
+    from test_pp_score import calib_for_world
+
+    calib = calib_for_world()
+    rng = np.random.default_rng(2)
+    # two overlapping boxes and one apart, each with points inside
+    boxes = np.array([[10.0, 0.0, 0.0, 4.0, 2.0, 1.5, 0.0], [10.3, 0.1, 0.0, 4.0, 2.0, 1.5, 0.0],
+                      [20.0, 5.0, 0.0, 4.0, 2.0, 1.5, 0.5]])
+    pts = np.concatenate([b[:3] + rng.uniform(-0.4, 0.4, (30, 3)) for b in boxes])
+    scored = lidar_to_labels(boxes, calib, score=[0.4, 0.9, 0.7])
+    kept, stats = filter_frame(scored, pts, calib, None, nms_iou=0.1)
+    np.testing.assert_array_equal(kept.loc, scored.loc[[1, 2]])  # NMS keeps the 0.9 one, input order
+    assert stats == {"boxes": 3, "low_score": 0, "empty_or_pp": 0, "nms": 1, "kept": 2}
+    kept, stats = filter_frame(scored, pts, calib, None, nms_iou=0.1, min_score=0.8)
+    np.testing.assert_array_equal(kept.loc, scored.loc[[1]])
+    assert stats["low_score"] == 2
+    unscored = lidar_to_labels(boxes, calib)
+    kept, stats = filter_frame(unscored, pts, calib, None, nms_iou=0.1, min_score=0.8)
+    np.testing.assert_array_equal(kept.loc, unscored.loc[[0, 2]])  # file order decides; no score cut
+    assert kept.score is None and list(kept.type) == ["Dynamic", "Dynamic"]
