@@ -25,8 +25,11 @@ On disk (DESIGN.md): ``DATA/pp_score/ID.npy`` float32 (N,), aligned with
 
     {"version": 1, "params": {"radius": 0.3, "window": ..., "traversals_sha256": ...,
      "meta_sha256": ...}, "frames": {"000123": 5, ...}  # frame -> traversals used
-     "skipped": {"000007": "no traversals in traversals.jsonl", ...},
-     "complete": true, "last_run": {"computed": 10, "reused": 0, "skipped": 1}}
+     "skipped": {"000007": "no traversals in traversals.jsonl", ...}, "complete": true}
+
+(frames and skipped sorted; a rerun that changes nothing rewrites the same bytes) and
+``DATA/pp_score/last_run.json`` ``{"split": "train", "computed": 10, "reused": 0,
+"skipped": 1}``.
 
 A run whose ``params`` differ from the manifest's deletes the old scores before
 computing anything, so a changed radius, a reconverted dataset or a new traversal index
@@ -59,12 +62,13 @@ from modest_bench.io_utils import save_npy, write_json
 from .aggregate import RadiusIndex, ScanCache, aggregate_traversal, load_scan, scan_to_world
 
 __all__ = ["PP_SCORE_VERSION", "radius_counts_reference", "radius_counts", "pp_score_reference",
-           "pp_score_from_counts", "compute_pp_scores", "load_pp_score", "read_manifest"]
+           "pp_score_from_counts", "compute_pp_scores", "load_pp_score", "read_manifest", "read_last_run"]
 
 #: bump when the numbers a given input produces change
 PP_SCORE_VERSION = 1
 PP_DIR = "pp_score"
 MANIFEST = "manifest.json"
+LAST_RUN = "last_run.json"
 
 #: one world-frame index per sequence serves this many consecutive origin frames: more
 #: frames share the build, but every extra frame adds its scans to the index
@@ -396,11 +400,22 @@ def compute_pp_scores(data, split: str = "train", radius: float = 0.3, workers: 
         for fid, _ in done:
             manifest["frames"][fid] = n_trav[fid]
     manifest["skipped"].update(skipped)
+    # sorted, and the run's bookkeeping kept apart: the same scores give the same bytes,
+    # so whoever hashes the manifest (self-training, seeds) sees no change on a rerun
+    manifest["frames"] = dict(sorted(manifest["frames"].items()))
+    manifest["skipped"] = dict(sorted(manifest["skipped"].items()))
     manifest["complete"] = True
-    manifest["last_run"] = {"split": split, "computed": sum(len(d) for d in results),
-                            "reused": reused, "skipped": len(skipped)}
     write_json(out_dir / MANIFEST, manifest)
+    write_json(out_dir / LAST_RUN, {"split": split, "computed": sum(len(d) for d in results),
+                                    "reused": reused, "skipped": len(skipped)})
     return out_dir
+
+
+def read_last_run(data) -> dict | None:
+    """What the last :func:`compute_pp_scores` did (``computed``, ``reused``, ``skipped``
+    frame counts and the ``split``), or None."""
+    path = Path(data) / PP_DIR / LAST_RUN
+    return json.loads(path.read_text()) if path.is_file() else None
 
 
 def load_pp_score(data, frame_id: str) -> np.ndarray:

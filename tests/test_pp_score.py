@@ -314,7 +314,7 @@ def test_manifest_skip_and_reuse(world, tmp_path):
     assert man["skipped"] == {last: "no traversals in traversals.jsonl"}
     assert set(man["frames"]) == set(ids[:-1]) and all(v == 4 for v in man["frames"].values())
     assert man["params"]["radius"] == 0.3 and man["params"]["window"] == [0.0, WINDOW]
-    assert man["complete"] and man["last_run"]["computed"] == len(ids) - 1
+    assert man["complete"] and pp.read_last_run(data)["computed"] == len(ids) - 1
     assert not (out / f"{last}.npy").exists()
     with pytest.raises(DataError, match=f"frame {last}: no PP score \\(no traversals"):
         pp.load_pp_score(data, last)
@@ -323,14 +323,16 @@ def test_manifest_skip_and_reuse(world, tmp_path):
         assert tau.dtype == np.float32 and len(tau) == len(Dataset(data).points(f))
     # a rerun reuses every file untouched
     mtimes = {p.name: p.stat().st_mtime_ns for p in out.glob("*.npy")}
+    manifest_bytes = (out / "manifest.json").read_bytes()
     pp.compute_pp_scores(data, workers=1, progress=False)
-    man2 = json.loads((out / "manifest.json").read_text())
-    assert man2["last_run"]["computed"] == 0 and man2["last_run"]["reused"] == len(ids) - 1
+    run = pp.read_last_run(data)
+    assert run["computed"] == 0 and run["reused"] == len(ids) - 1
+    assert (out / "manifest.json").read_bytes() == manifest_bytes  # stable for hashing
     assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.npy")} == mtimes
     # resumable: a lost file is the only one recomputed
     (out / f"{ids[0]}.npy").unlink()
     pp.compute_pp_scores(data, workers=1, progress=False)
-    assert json.loads((out / "manifest.json").read_text())["last_run"]["computed"] == 1
+    assert pp.read_last_run(data)["computed"] == 1
 
 
 def test_changed_parameters_never_reuse_stale_scores(world, tmp_path):

@@ -19,10 +19,10 @@ def pp_score(data, split, radius, workers, executor, ray_address, overwrite, ref
     """Compute the persistence-prior score of every point of every frame of SPLIT from
     its repeated traversals (traversals.jsonl); write DATA/pp_score/ID.npy and a
     manifest. Reruns skip finished frames; a changed parameter recomputes all."""
-    from ..reference.pp_score import compute_pp_scores, read_manifest
+    from ..reference.pp_score import compute_pp_scores, read_last_run
 
     out = compute_pp_scores(data, split=split, radius=radius, workers=workers, executor=executor,
                             ray_address=ray_address, overwrite=overwrite, fast=not reference)
-    run = read_manifest(data)["last_run"]
+    run = read_last_run(data)
     click.echo(f"pp-score: {run['computed']} frames computed, {run['reused']} reused, "
                f"{run['skipped']} skipped (see {out / 'manifest.json'}) -> {out}")
