@@ -279,7 +279,7 @@ def test_fast_counts_equal_reference_counts_on_dataset(world):
     np.testing.assert_array_equal(pp.radius_counts(w, world_clouds, 0.3), ref)
 
 
-def _gt_scores(data, kind):
+def _gt_scores(data):
     """(mean PP inside moving GT, inside persistent GT, background)."""
     ds = Dataset(data)
     persistent = ds.meta["persistent"]
@@ -298,7 +298,7 @@ def _gt_scores(data, kind):
 def test_movers_score_low_persistent_high(world, tmp_path):
     data = copy_world(world, tmp_path / "d")
     pp.compute_pp_scores(data, workers=1, progress=False)
-    moving, persistent, background = _gt_scores(data, "label_full")
+    moving, persistent, background = _gt_scores(data)
     assert moving < 0.15, moving
     assert background > 0.6, background
     assert persistent > 0.6, persistent  # the paper's known failure: parked cars look static
@@ -381,9 +381,18 @@ def test_scan_cache_reuses_and_notices_rewrites(world, tmp_path):
     assert cache.misses == before + 1 and len(cache.world(ds, s)) == len(pts) // 2
 
 
-def test_small_scan_cache_evicts():
-    cache = ScanCache(max_points=10)
-    assert cache.max_points == 10 and len(cache) == 0
+def test_small_scan_cache_evicts_oldest(world):
+    ds = Dataset(world)
+    scans = ds.traversals[ds.split("train")[0]][0].frames[:3]
+    n = len(ds.points(scans[0]))
+    cache = ScanCache(max_points=n + 1)  # room for about one scan
+    for s in scans:
+        cache.world(ds, s)
+    assert len(cache) == 1
+    cache.world(ds, scans[-1])
+    assert cache.hits == 1 and cache.misses == 3
+    cache.world(ds, scans[0])
+    assert cache.misses == 4
 
 
 # ----------------------------------------------------------------------------- bad input

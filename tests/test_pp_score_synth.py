@@ -4,7 +4,6 @@ reference, movers far below background, persistent parked cars high."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from modest_bench.dataset import Dataset
 from modest_bench.geometry import labels_to_lidar, points_in_boxes

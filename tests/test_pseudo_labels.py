@@ -14,11 +14,11 @@ from modest_bench.cli import main
 from modest_bench.dataset import Dataset
 from modest_bench.errors import ConfigError, ContractError, DataError
 from modest_bench.geometry import corners_lidar, labels_to_lidar, lidar_to_labels
-from modest_bench.kitti import Labels, read_labels, write_labels
+from modest_bench.kitti import read_labels, write_labels
 from modest_bench.reference.pp_score import compute_pp_scores
 from modest_bench.reference.pseudo_labels import (filter_pseudo_labels, pseudo_label_keep,
                                                   pseudo_label_keep_reference)
-from test_pp_score import build_world, copy_world
+from test_pp_score import build_world
 
 
 def brute_keep(points, boxes, pp, percentile, gamma):
