@@ -394,7 +394,7 @@ def compute_pp_scores(data, split: str = "train", radius: float = 0.3, workers: 
 
     fn = partial(_run_chunk, str(ds.root), float(radius), bool(fast))
     results = map_frames(fn, chunks, workers=workers, executor=executor, ray_address=ray_address,
-                         desc="pp-score", progress=progress)
+                         desc=f"pp-score ({len(todo)} frames, in runs of <= {size})", progress=progress)
     n_trav = {fid: len(t) for fid, t in todo}
     for done in results:
         for fid, _ in done:
