@@ -101,9 +101,9 @@ class BEVDetector:
 
     name = "bev"
 
-    def __init__(self, epochs: int = 14, batch_size: int = 4, lr: float = 3e-3, weight_decay: float = 1e-4,
+    def __init__(self, epochs: int = 8, batch_size: int = 4, lr: float = 3e-3, weight_decay: float = 1e-4,
                  cell: float = 0.5, stride: int = 2, x_range=(0.0, 84.0), y_range=(-48.0, 48.0),
-                 z_range=(-3.0, 1.0), z_slices: int = 4, widths=(24, 32, 64), threads: int = 2,
+                 z_range=(-3.0, 1.0), z_slices: int = 4, widths=(16, 24, 48), threads: int = 2,
                  augment: bool = True, rot_range: float = math.pi / 12, scale_range=(0.95, 1.05),
                  score_threshold: float = 0.05, nms_iou: float = 0.1, max_objects: int = 100,
                  fov_filter: bool = True, min_radius: int = 1, progress: bool = True):

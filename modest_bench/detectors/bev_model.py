@@ -24,7 +24,7 @@ class BEVNet(nn.Module):
     times coarser for context, and comes back with one transposed convolution and a skip.
     """
 
-    def __init__(self, in_channels: int, widths=(24, 32, 64), stride: int = 2):
+    def __init__(self, in_channels: int, widths=(16, 24, 48), stride: int = 2):
         super().__init__()
         c0, c1, c2 = widths
         layers, cin = [], in_channels
@@ -32,16 +32,18 @@ class BEVNet(nn.Module):
         while s > 1:
             layers.append(_cbr(cin, c0, 2))
             cin, s = c0, s // 2
-        layers += [_cbr(cin, c1), _cbr(c1, c1)]
+        layers.append(_cbr(cin, c1))
         self.stem = nn.Sequential(*layers)
         self.down = nn.Sequential(_cbr(c1, c2, 2), _cbr(c2, c2), _cbr(c2, c2))
         self.up = nn.Sequential(nn.ConvTranspose2d(c2, c1, 2, 2, bias=False), nn.BatchNorm2d(c1),
                                 nn.ReLU(inplace=True))
-        self.fuse = _cbr(2 * c1, c1)
-        self.heat = nn.Sequential(_cbr(c1, c1), nn.Conv2d(c1, 1, 1))
-        self.reg = nn.Sequential(_cbr(c1, c1), nn.Conv2d(c1, len(REG_NAMES), 1))
+        # one shared 3x3 layer feeds both 1x1 heads: most of a CPU budget goes to the
+        # full-resolution layers, so they are kept few
+        self.fuse = nn.Sequential(_cbr(2 * c1, c1), _cbr(c1, c1))
+        self.heat = nn.Conv2d(c1, 1, 1)
+        self.reg = nn.Conv2d(c1, len(REG_NAMES), 1)
         # start the heatmap at a prior of 0.01 so the focal loss does not explode (CenterNet)
-        nn.init.constant_(self.heat[-1].bias, -4.6)
+        nn.init.constant_(self.heat.bias, -4.6)
 
     def forward(self, x):
         a = self.stem(x)
