@@ -14,6 +14,9 @@ Workspace (DESIGN.md)::
     WORK/round_XX/DONE          written last: hashes of the round's inputs and outputs
     WORK/summary.md, WORK/ap_vs_round.png
 
+The detectors and the filter read ``WORK/data``: DATA through symlinks, with the train split
+restricted to the frames that have R0 labels.
+
 Resuming: a round whose ``DONE`` matches its inputs (labels, data meta and splits, detector
 config, seed, warm start and filter settings) is skipped; the first round that does not
 match is recomputed, and so is every round after it.
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
 from contextlib import contextmanager
@@ -113,6 +117,30 @@ def _read_done(path: Path) -> dict | None:
     return d if isinstance(d, dict) and d.get("version") == DONE_VERSION else None
 
 
+def _data_view(ds: Dataset, view: Path, train_frames, test_frames) -> Path:
+    """``WORK/data``: DATA seen through symlinks, with ``ImageSets/train.txt`` holding only the
+    frames that have R0 labels (DATA itself is never modified)."""
+    view.mkdir(parents=True, exist_ok=True)
+    for entry in ds.root.iterdir():
+        if entry.name == "ImageSets":
+            continue
+        link = view / entry.name
+        target = entry.resolve()
+        if link.is_symlink() and Path(os.readlink(link)) == target:
+            continue
+        if link.is_symlink() or link.is_file():
+            link.unlink()
+        elif link.exists():
+            shutil.rmtree(link)
+        link.symlink_to(target, target_is_directory=entry.is_dir())
+    for split, frames in (("train", train_frames), ("test", test_frames), ("val", test_frames)):
+        text = "".join(f + "\n" for f in frames)
+        p = view / "ImageSets" / f"{split}.txt"
+        if not p.is_file() or p.read_text() != text:
+            write_text(p, text)
+    return view
+
+
 def _default_protocol(ds: Dataset) -> str:
     src = str(ds.meta.get("source", "")).lower()
     return "modest-nuscenes" if "nuscenes" in src else "modest-lyft"
@@ -132,7 +160,10 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
     work : path
         The workspace; reused rounds are those whose ``DONE`` matches.
     seeds : path, optional
-        R0's training labels (one ``ID.txt`` per train frame). Required unless ``supervised``.
+        R0's training labels, ``ID.txt`` per train frame. Train frames without a file (the
+        seed generator skips frames without traversals) are left out of every round: the
+        detectors see ``WORK/data``, a symlinked view of DATA whose train split lists only
+        the seeded frames. Required unless ``supervised``.
     detector : str or detector object
         A registered name (``bev``, ``openpcdet``, ``command``, plug-ins) or an instance.
     rounds : int
@@ -167,20 +198,27 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
         raise ConfigError("selftrain: give either seeds or supervised=True, not both")
     if not supervised and seeds is None:
         raise ConfigError("selftrain: seed labels are missing (pass seeds, or supervised=True to train on GT)")
-    ds = Dataset(data)
-    train_frames, test_frames = ds.split("train"), ds.split("test")
-    if not train_frames or not test_frames:
-        raise ConfigError(f"selftrain needs frames in both splits of {ds.root} "
-                          f"(train {len(train_frames)}, test {len(test_frames)})")
+    source_ds = Dataset(data)
+    all_train, test_frames = source_ds.split("train"), source_ds.split("test")
+    if not all_train or not test_frames:
+        raise ConfigError(f"selftrain needs frames in both splits of {source_ds.root} "
+                          f"(train {len(all_train)}, test {len(test_frames)})")
     work = Path(work)
     with _step(0, "labels"):
-        src = ds.root / "training" / "label_2" if supervised else Path(seeds)
+        src = source_ds.root / "training" / "label_2" if supervised else Path(seeds)
         if not src.is_dir():
             raise ContractError("seed label folder is missing", src)
-        for f in train_frames:
-            if not (src / f"{f}.txt").is_file():
-                raise ContractError(f"frame {f}: label file is missing", src / f"{f}.txt")
+        # seeds exist only where the PP score could be computed (frames with traversals);
+        # self-training uses exactly those train frames, as MODEST does
+        train_frames = [f for f in all_train if (src / f"{f}.txt").is_file()]
+        if supervised and len(train_frames) != len(all_train):
+            f = next(f for f in all_train if f not in set(train_frames))
+            raise ContractError(f"frame {f}: label file is missing", src / f"{f}.txt")
+        if not train_frames:
+            raise ContractError(f"no label file for any of the {len(all_train)} train frames", src)
         r0_hash = hash_label_dir(src, train_frames)
+    work.mkdir(parents=True, exist_ok=True)
+    ds = Dataset(_data_view(source_ds, work / "data", train_frames, test_frames))
     det = detector if hasattr(detector, "train") else get_detector(detector, **(detector_options or {}))
     if warm_start and not supports_init_checkpoint(det):
         raise ConfigError(f"detector {getattr(det, 'name', det)!r} cannot warm-start (its train() takes no "
@@ -189,8 +227,9 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
     data_hash = hash_data(ds, pp_filter and rounds > 0)
     protocol = protocol or _default_protocol(ds)
     filter_options = dict(filter_options or {})
-    work.mkdir(parents=True, exist_ok=True)
-    write_json(work / "selftrain.json", {"data": str(ds.root.resolve()), "seeds": None if seeds is None else str(seeds),
+    write_json(work / "selftrain.json", {"data": str(source_ds.root.resolve()),
+                                         "seeds": None if seeds is None else str(seeds),
+                                         "train_frames": len(train_frames), "train_frames_in_data": len(all_train),
                                          "supervised": supervised, "rounds": rounds, "pp_filter": pp_filter,
                                          "warm_start": warm_start, "seed": seed, "detector": detector_config(det),
                                          "filter_options": filter_options, "protocol": str(protocol)})

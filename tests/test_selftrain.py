@@ -160,9 +160,10 @@ def test_bad_inputs(plugin, scene, seeds, tmp_path):
         selftrain(scene, tmp_path / "w", seeds=seeds, detector="nope")
     with pytest.raises(ConfigError, match="'rounds' parameter"):
         selftrain(scene, tmp_path / "w", seeds=seeds, detector="tiny", rounds=-1)
-    (seeds / "000003.txt").unlink()
-    with pytest.raises(ContractError, match=r"round 00 \(labels\): .*000003\.txt: frame 000003: label file is missing"):
-        selftrain(scene, tmp_path / "w", seeds=seeds, detector="tiny")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ContractError, match=r"round 00 \(labels\): .*empty: no label file for any of the 6 train"):
+        selftrain(scene, tmp_path / "w", seeds=empty, detector="tiny")
     assert not (tmp_path / "w" / "round_00").exists()
     with pytest.raises(ContractError, match=r"round 00 \(labels\): .*nowhere: seed label folder is missing"):
         selftrain(scene, tmp_path / "w", seeds=tmp_path / "nowhere", detector="tiny")
@@ -181,6 +182,20 @@ def test_cli_bad_inputs_exit_2(scene, seeds, tmp_path):
     p = _cli(base + ["--seeds", str(seeds), "--detector", "nope"], env)
     assert p.returncode == 2 and "unknown detector 'nope'" in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "w" / "round_00").exists()
+
+
+def test_frames_without_seeds_are_left_out(plugin, scene, seeds, tmp_path):
+    (seeds / "000003.txt").unlink()
+    work = tmp_path / "w"
+    selftrain(scene, work, seeds=seeds, detector="tiny", rounds=1, pp_filter=False, workers=1, progress=False)
+    train = (scene / "ImageSets" / "train.txt").read_text().split()
+    want = [f for f in train if f != "000003"]
+    assert (work / "data" / "ImageSets" / "train.txt").read_text().split() == want
+    assert (scene / "ImageSets" / "train.txt").read_text().split() == train  # DATA untouched
+    for r in ("round_00", "round_01"):
+        assert sorted(p.stem for p in (work / r / "labels").glob("*.txt")) == want
+        assert sorted(p.stem for p in (work / r / "pred_train").glob("*.txt")) == want
+    assert json.loads((work / "selftrain.json").read_text())["train_frames"] == 5
 
 
 def test_supervised_and_warm_start(plugin, scene, tmp_path):
@@ -207,3 +222,23 @@ def test_selftrain_with_bev(scene, seeds, tmp_path):
         lab = read_labels(f)
         rows = {tuple(np.r_[pred.loc[i], pred.dims[i], pred.ry[i]]) for i in range(len(pred))}
         assert all(tuple(np.r_[lab.loc[i], lab.dims[i], lab.ry[i]]) in rows for i in range(len(lab)))
+
+
+def test_pp_filter_on_the_synthetic_world(plugin, tiny_lyft_seeds, tiny_lyft_pp, tmp_path):
+    """The real pipeline: converted synthetic Lyft data, PP scores and MODEST seeds; R1's labels
+    are R0's train predictions after the PP filter, a subset of those kept without it."""
+    from modest_bench.dataset import Dataset
+
+    kept = {}
+    for pp in (True, False):
+        work = tmp_path / f"w{pp}"
+        res = selftrain(tiny_lyft_pp, work, seeds=tiny_lyft_seeds, detector="tiny", rounds=1, pp_filter=pp,
+                        workers=1, progress=False)
+        assert [r["round"] for r in res["rounds"]] == [0, 1]
+        frames = Dataset(work / "data").split("train")  # the seeded train frames
+        assert 0 < len(frames) <= len(Dataset(tiny_lyft_pp).split("train"))
+        kept[pp] = sum(len(read_labels(work / "round_01" / "labels" / f"{f}.txt")) for f in frames)
+        total = sum(len(read_labels(work / "round_00" / "pred_train" / f"{f}.txt")) for f in frames)
+        ev = json.loads((work / "round_01" / "eval.json").read_text())
+        assert ev["counts"]["frames"] == len(Dataset(tiny_lyft_pp).split("test"))
+    assert 0 < kept[True] <= kept[False] <= total
