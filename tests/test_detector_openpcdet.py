@@ -332,3 +332,18 @@ def test_selftrain_r0_with_fake_openpcdet(fake_opcd, scene, seeds, tmp_path):
                     detector_options={"openpcdet_root": str(root), "python": str(py), "epochs": 1})
     assert res["rounds"][0]["eval"]["counts"]["frames"] == 4
     assert (tmp_path / "w" / "round_00" / "DONE").is_file()
+
+
+def test_cli_openpcdet_root(fake_opcd, scene, seeds, tmp_path):
+    from click.testing import CliRunner
+
+    from modest_bench.cli import cli
+
+    root, py, _ = fake_opcd
+    base = ["train", "--data", str(scene), "--labels", str(seeds), "--work", str(tmp_path / "m"),
+            "--openpcdet-root", str(root), "-o", f"python={py}", "-o", "epochs=1"]
+    r = CliRunner().invoke(cli, base + ["--detector", "openpcdet"])
+    assert r.exit_code == 0, r.output
+    assert r.output.strip().endswith("checkpoint_epoch_1.pth")
+    r = CliRunner().invoke(cli, base + ["--detector", "bev"])
+    assert r.exit_code == 2 and "only applies to --detector openpcdet" in r.output

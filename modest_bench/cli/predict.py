@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from .options import data_option, split_option
-from .train import detector_options, parse_detector_options
+from .train import detector_options
 
 
 @click.command("predict")
@@ -21,7 +21,7 @@ def predict(data, checkpoint, detector, options, split, out):
     from ..dataset import Dataset
     from ..detectors.base import get_detector, validate_prediction_dir
 
-    det = get_detector(detector, **parse_detector_options(options))
+    det = get_detector(detector, **options)
     frames = Dataset(data).split(split)
     det.predict(data, split, checkpoint, out)
     n = validate_prediction_dir(out, frames)

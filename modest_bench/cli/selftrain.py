@@ -6,7 +6,7 @@ from __future__ import annotations
 import click
 
 from .options import data_option, executor_options, seed_option
-from .train import detector_options, parse_detector_options
+from .train import detector_options
 
 
 @click.command("selftrain")
@@ -36,7 +36,7 @@ def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, w
         raise click.UsageError("--seeds is required (or --supervised to train on ground truth)")
     res = run(data, work, seeds=seeds, detector=detector, rounds=rounds, supervised=supervised,
               pp_filter=not no_pp, warm_start=warm_start, seed=seed,
-              detector_options=parse_detector_options(options), workers=workers, executor=executor,
+              detector_options=options, workers=workers, executor=executor,
               ray_address=ray_address, protocol=protocol)
     done = [r["round"] for r in res["rounds"] if r["skipped"]]
     if done:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 
 import click
@@ -26,13 +27,26 @@ def parse_detector_options(pairs) -> dict:
 
 
 def detector_options(f):
-    """--detector NAME and repeatable -o/--detector-option KEY=VALUE."""
-    f = click.option("-o", "--detector-option", "options", multiple=True, metavar="KEY=VALUE",
-                     help="A detector option (repeatable), e.g. -o epochs=10 -o lr=0.002; "
-                          "values are JSON when they parse.")(f)
+    """--detector NAME, repeatable -o/--detector-option KEY=VALUE and --openpcdet-root; the
+    command receives ``detector`` and ``options`` (a dict of detector keyword options)."""
+
+    @functools.wraps(f)
+    def wrapper(*args, detector="bev", options=(), openpcdet_root=None, **kw):
+        opts = parse_detector_options(options)
+        if openpcdet_root is not None:
+            if detector != "openpcdet":
+                raise click.BadParameter("only applies to --detector openpcdet", param_hint="--openpcdet-root")
+            opts["openpcdet_root"] = openpcdet_root
+        return f(*args, detector=detector, options=opts, **kw)
+
+    wrapper = click.option("--openpcdet-root", type=click.Path(exists=True, file_okay=False), default=None,
+                           help="OpenPCDet checkout for --detector openpcdet (or $OPENPCDET_ROOT).")(wrapper)
+    wrapper = click.option("-o", "--detector-option", "options", multiple=True, metavar="KEY=VALUE",
+                           help="A detector option (repeatable), e.g. -o epochs=10 -o lr=0.002; "
+                                "values are JSON when they parse (quote a string: -o 'x=\"true\"').")(wrapper)
     return click.option("--detector", default="bev", show_default=True,
                         help="Detector name: bev, openpcdet, command, or a plug-in of the entry-point "
-                             "group modest_bench.detectors.")(f)
+                             "group modest_bench.detectors.")(wrapper)
 
 
 @click.command("train")
@@ -48,6 +62,6 @@ def train(data, labels, detector, options, work, split, seed):
     """Train a detector; prints the checkpoint path."""
     from ..detectors.base import get_detector
 
-    det = get_detector(detector, **parse_detector_options(options))
+    det = get_detector(detector, **options)
     ckpt = det.train(data, split, labels, work, seed)
     click.echo(str(ckpt))
