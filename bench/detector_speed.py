@@ -57,11 +57,20 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=40)
     ap.add_argument("--epochs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=2, help="Runs of each setting; the fastest counts.")
     a = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="bev_speed_"))
     try:
         data = _subset(a.data, a.frames, tmp)
-        rows = [measure(data, 1, a.epochs, tmp), measure(data, a.threads, a.epochs, tmp)]
+        warm = tmp / "warm"  # one short run first: torch's kernel selection and the file cache
+        warm.mkdir()
+        measure(_subset(a.data, 4, warm), a.threads, 1, warm)
+        runs = {1: [], a.threads: []}
+        for _ in range(a.repeat):  # interleaved, so a change in machine load hits both alike
+            for t in runs:
+                runs[t].append(measure(data, t, a.epochs, tmp))
+        rows = [{"threads": t, "train_fps": max(r["train_fps"] for r in rs),
+                 "predict_fps": max(r["predict_fps"] for r in rs)} for t, rs in runs.items()]
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     base = rows[0]
