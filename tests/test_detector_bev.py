@@ -250,3 +250,24 @@ def test_bad_checkpoint_is_rejected_and_nothing_written(scene, tmp_path):
     assert not out.exists()
     with pytest.raises(ContractError, match="checkpoint is missing"):
         get_detector("bev", **FAST).predict(scene, "test", tmp_path / "none.pt", out)
+
+
+def test_torch_is_an_extra(scene, tmp_path):
+    """The core (registry, bev options, selftrain) imports without torch; training says what to install."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['torch'] = None\n"
+            "import modest_bench.detectors, modest_bench.selftrain, modest_bench.detectors.bev as b\n"
+            "from modest_bench.errors import ConfigError\n"
+            "d = modest_bench.detectors.get_detector('bev')\n"
+            "try:\n"
+            f"    d.train({str(scene)!r}, 'train', {str(scene / 'training' / 'label_2')!r}, {str(tmp_path)!r}, 0)\n"
+            "except ConfigError as e:\n"
+            "    print(e)\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "needs PyTorch: pip install 'modest-bench[detector]'" in p.stdout
+    p = subprocess.run([sys.executable, "-c", "import sys, modest_bench.detectors.bev, modest_bench.cli.train; "
+                        "print('torch' in sys.modules)"], capture_output=True, text=True)
+    assert p.stdout.strip() == "False", p.stderr
