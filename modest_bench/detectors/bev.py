@@ -301,7 +301,11 @@ class BEVDetector:
         if len(boxes):
             keep = rotated_nms(boxes[:, [0, 1, 3, 4, 6]], scores, self.nms_iou)
             boxes, scores = boxes[keep], scores[keep]
-        return lidar_to_labels(boxes, fr["calib"], score=np.clip(scores, 0.0, 1.0), image_size=fr["image_size"])
+        labels = lidar_to_labels(boxes, fr["calib"], score=np.clip(scores, 0.0, 1.0), image_size=fr["image_size"])
+        # the observation angle with scalar libm (see bev_data.decode: bit-reproducible files)
+        labels.alpha = np.array([ry - math.atan2(x, z) for ry, x, z in
+                                 zip(labels.ry, labels.loc[:, 0], labels.loc[:, 2])], np.float64)
+        return labels
 
 
 def _with_grid(det: BEVDetector, grid: Grid) -> BEVDetector:

@@ -196,9 +196,12 @@ def decode(heat: np.ndarray, reg: np.ndarray, peaks: np.ndarray, grid: Grid,
     oc = grid.out_cell
     x = grid.x_range[0] + (i + r[0]) * oc
     y = grid.y_range[0] + (j + r[1]) * oc
-    # sizes clamped to what a road object can be, so an untrained head writes valid files
-    dims = np.exp(np.clip(r[3:6], math.log(0.05), math.log(30.0)))
-    yaw = np.arctan2(r[6], r[7])
+    # sizes clamped to what a road object can be, so an untrained head writes valid files.
+    # Scalar libm, not numpy's SIMD loops: those round the last bit differently depending on
+    # an array's memory alignment, which would make two identical runs write different files.
+    logd = np.clip(r[3:6], math.log(0.05), math.log(30.0))
+    dims = np.array([[math.exp(v) for v in row] for row in logd]).reshape(3, -1)
+    yaw = np.array([math.atan2(s_, c_) for s_, c_ in zip(r[6], r[7])], np.float64)
     boxes = np.column_stack([x, y, r[2], dims[0], dims[1], dims[2], yaw])
     return boxes, s.astype(np.float64)
 
