@@ -304,7 +304,9 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
 
 def _outputs_intact(rd: Path, done: dict) -> bool:
     """A DONE is trusted only while the files it vouches for are still there."""
-    return all((rd / p).exists() for p in ("labels", "pred_train", "pred_test", "eval.json"))
+    ckpt = Path(done.get("checkpoint", ""))
+    ckpt = ckpt if ckpt.is_absolute() else rd.parent / ckpt
+    return ckpt.exists() and all((rd / p).exists() for p in ("labels", "pred_train", "pred_test", "eval.json"))
 
 
 def _check_predictions(out: Path, frames, det) -> None:

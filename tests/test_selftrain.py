@@ -108,6 +108,9 @@ def test_workspace_resume_and_invalidation(plugin, scene, seeds, tmp_path):
     shutil.rmtree(work / "round_02" / "pred_test")
     res = _run(scene, work, seeds, n, rounds=3, detector_options={"score": 0.8}, seed=1)
     assert _count(n) == 18 and [r["skipped"] for r in res["rounds"]] == [True, True, False, False]
+    (work / "round_03" / "model" / "tiny.json").unlink()  # so is a lost checkpoint
+    res = _run(scene, work, seeds, n, rounds=3, detector_options={"score": 0.8}, seed=1)
+    assert _count(n) == 19 and [r["skipped"] for r in res["rounds"]] == [True, True, True, False]
 
 
 def _cli(args, env):
