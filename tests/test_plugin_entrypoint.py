@@ -167,8 +167,6 @@ def test_unknown_and_broken_plugins(plugin):
 
 
 def test_cli_unknown_detector_exits_2(scene, tmp_path):
-    from modest_bench.cli import main
-
     p = subprocess.run([sys.executable, "-c", "from modest_bench.cli import main; main()", "train", "--data",
                         str(scene), "--labels", str(scene / "training" / "label_2"), "--detector", "nope",
                         "--work", str(tmp_path / "w")], capture_output=True, text=True)
@@ -178,4 +176,3 @@ def test_cli_unknown_detector_exits_2(scene, tmp_path):
     r = CliRunner().invoke(cli, ["train", "--data", str(scene), "--labels", str(scene / "training" / "label_2"),
                                  "-o", "epochs", "--work", str(tmp_path / "w")])
     assert r.exit_code == 2 and "KEY=VALUE" in r.output
-    del main
