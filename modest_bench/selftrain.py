@@ -184,6 +184,8 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
         Evaluation protocol (default: ``modest-nuscenes`` for nuScenes data, else ``modest-lyft``).
     filter_options : dict, optional
         Extra keyword options of ``filter_pseudo_labels`` (percentile, gamma, nms_iou, min_score).
+        ``min_score`` defaults to the detector's ``pseudo_label_min_score`` attribute (bev: 0.2;
+        0 when absent).
 
     Returns
     -------
@@ -226,7 +228,9 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
     det_hash = _hash_json(detector_config(det))
     data_hash = hash_data(ds, pp_filter and rounds > 0)
     protocol = protocol or _default_protocol(ds)
-    filter_options = dict(filter_options or {})
+    # a detector's scores need not be calibrated like PointRCNN's: it may name the score
+    # below which its predictions are too unreliable to become pseudo-labels
+    filter_options = {"min_score": float(getattr(det, "pseudo_label_min_score", 0.0)), **(filter_options or {})}
     write_json(work / "selftrain.json", {"data": str(source_ds.root.resolve()),
                                          "seeds": None if seeds is None else str(seeds),
                                          "train_frames": len(train_frames), "train_frames_in_data": len(all_train),

@@ -23,10 +23,13 @@ from .train import detector_options
 @click.option("--warm-start", is_flag=True, help="Fine-tune each round from the previous checkpoint.")
 @click.option("--protocol", type=click.Choice(["modest-lyft", "modest-nuscenes", "kitti"]), default=None,
               help="Evaluation protocol (default: by the dataset's source).")
+@click.option("--min-score", type=click.FloatRange(0, 1), default=None,
+              help="Predictions below this score do not become pseudo-labels (default: the detector's "
+                   "choice; bev 0.2).")
 @seed_option
 @executor_options
-def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, warm_start, protocol, seed,
-              workers, executor, ray_address):
+def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, warm_start, protocol, min_score,
+              seed, workers, executor, ray_address):
     """Self-train a detector; prints the R0..RK table (also in WORK/summary.md)."""
     from ..selftrain import selftrain as run
 
@@ -37,7 +40,8 @@ def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, w
     res = run(data, work, seeds=seeds, detector=detector, rounds=rounds, supervised=supervised,
               pp_filter=not no_pp, warm_start=warm_start, seed=seed,
               detector_options=options, workers=workers, executor=executor,
-              ray_address=ray_address, protocol=protocol)
+              ray_address=ray_address, protocol=protocol,
+              filter_options=None if min_score is None else {"min_score": min_score})
     done = [r["round"] for r in res["rounds"] if r["skipped"]]
     if done:
         click.echo(f"reused finished rounds: {', '.join(f'R{r}' for r in done)}", err=True)

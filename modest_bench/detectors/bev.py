@@ -100,6 +100,10 @@ class BEVDetector:
     """
 
     name = "bev"
+    #: predictions below this score do not become pseudo-labels in self-training: on the demo
+    #: world R0's train predictions at >= 0.2 have BEV-IoU-0.25 precision 82 % / recall 33 %
+    #: after the PP filter, against 63 % / 35 % at >= 0.1 (the seeds: 83 % / 25 %)
+    pseudo_label_min_score = 0.2
 
     def __init__(self, epochs: int = 8, batch_size: int = 4, lr: float = 3e-3, weight_decay: float = 1e-4,
                  cell: float = 0.5, stride: int = 2, x_range=(0.0, 84.0), y_range=(-48.0, 48.0),
