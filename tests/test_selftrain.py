@@ -245,3 +245,19 @@ def test_pp_filter_on_the_synthetic_world(plugin, tiny_lyft_seeds, tiny_lyft_pp,
         ev = json.loads((work / "round_01" / "eval.json").read_text())
         assert ev["counts"]["frames"] == len(Dataset(tiny_lyft_pp).split("test"))
     assert 0 < kept[True] <= kept[False] <= total
+
+
+def test_min_score_floor_of_pseudo_labels(plugin, scene, seeds, tmp_path):
+    """The tiny oracle scores 0.9: a floor above drops every pseudo-label, one below keeps them."""
+    def r1_boxes(work):
+        return sum(len(read_labels(p)) for p in (work / "round_01" / "labels").glob("*.txt"))
+
+    runner = CliRunner()
+    for floor, want_empty in (("0.95", True), ("0.5", False)):
+        work = tmp_path / f"w{floor}"
+        r = runner.invoke(cli, ["selftrain", "--data", str(scene), "--seeds", str(seeds), "--detector", "tiny",
+                                "--rounds", "1", "--work", str(work), "--no-pp-filter", "--workers", "1",
+                                "--min-score", floor])
+        assert r.exit_code == 0, r.output
+        assert (r1_boxes(work) == 0) == want_empty
+        assert json.loads((work / "selftrain.json").read_text())["filter_options"] == {"min_score": float(floor)}
