@@ -206,6 +206,9 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     write_jsonl(out / "traversals.jsonl", index_rows)
     meta = _meta(kept, summaries, split, plan, class_map, traversal, index_rows, truncated)
     meta.update(extra_meta or {})
+    # Run bookkeeping stays out of meta.json: everything downstream (PP manifest, seeds,
+    # selftrain's DONE) hashes meta.json, so a no-op rerun must leave it byte-identical.
+    write_json(out / LAST_RUN_FILE, {"frames": len(kept), "resumed_frames": sum(s["skipped"] for s in summaries)})
     write_json(out / "meta.json", meta)
     return out
 
@@ -250,11 +253,13 @@ def _prepare_out(out: Path, plan: dict, overwrite: bool) -> None:
     write_json(out / PLAN_FILE, plan)
 
 
+LAST_RUN_FILE = ".convert_last_run.json"
+
+
 def _meta(kept, summaries, split, plan, class_map, traversal, index_rows, truncated) -> dict:
     gt = {kind: {c: 0 for c in GT_CLASSES} for kind in ("label_2", "label_full")}
-    images, skipped, planes = {}, 0, 0
+    images, planes = {}, 0
     for s in summaries:
-        skipped += s["skipped"]
         planes += bool(s.get("plane"))
         if s.get("image"):
             images[s["image"]] = images.get(s["image"], 0) + 1
@@ -281,7 +286,6 @@ def _meta(kept, summaries, split, plan, class_map, traversal, index_rows, trunca
             "traversal_frames": len(index_rows),
             "images": images,
             "planes": planes,
-            "resumed_frames": skipped,
         },
         "traversal": traversal.to_dict(),
         "window": [float(traversal.window[0]), float(traversal.window[1])],

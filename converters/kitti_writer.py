@@ -153,6 +153,13 @@ def blank_png(width: int, height: int) -> bytes:
     return buf.getvalue()
 
 
+def image_kind(source: str | None) -> str:
+    """What :func:`write_image` does with ``source``: "copied", "converted" or "blank"."""
+    if source and os.path.isfile(source):
+        return "copied" if source.lower().endswith(".png") else "converted"
+    return "blank"
+
+
 def write_image(path: Path, source: str | None, size) -> str:
     """Copy a PNG, re-encode any other image as PNG, or write a blank one of ``size``.
     Returns "copied", "converted" or "blank"."""
@@ -194,6 +201,7 @@ def convert_frame(job: FrameJob, root: str) -> dict:
         if job.keyframe:
             summary["label_2"] = _class_counts(read_labels(paths["label_2"]))
             summary["label_full"] = _class_counts(read_labels(paths["label_full"]))
+            summary["image"] = image_kind(job.image_path)  # meta.json must not depend on resuming
         summary["plane"] = paths["planes"].is_file() if job.plane_z_max is not None else None
         return summary
     scan = READERS[job.reader](job.lidar_path)

@@ -47,14 +47,17 @@ def test_resume_after_kill_redoes_only_missing_frames(tiny_lyft_raw, tiny_lyft_d
     stray = data / "training" / "velodyne" / f".{ids[5]}.bin.abc123.tmp"
     stray.write_bytes(b"\0" * 100)  # a half-written scan of a killed worker
     before = snapshot(data)
+    meta_before = (tiny_lyft_data / "meta.json").read_bytes()
     convert_lyft(tiny_lyft_raw, data, workers=1, progress=False)
     after = snapshot(data)
     assert not stray.exists()
     redone = {k for k in after if k in before and after[k] != before[k]}
     per_frame = {k for k in redone if k.startswith("training/")}
     assert {Path(k).stem for k in per_frame} <= set(gone), sorted(per_frame)[:5]
-    meta = json.loads((data / "meta.json").read_text())
-    assert meta["counts"]["resumed_frames"] == len(ids) - len(gone)
+    last_run = json.loads((data / ".convert_last_run.json").read_text())
+    assert last_run["resumed_frames"] == len(ids) - len(gone)
+    # downstream caches hash meta.json: a resumed conversion must write the same bytes
+    assert (data / "meta.json").read_bytes() == meta_before
     for kind, fid, ext in (("velodyne", gone[0], ".bin"), ("label_2", gone[1], ".txt"),
                            ("image_2", gone[2], ".png")):
         assert (data / "training" / kind / f"{fid}{ext}").read_bytes() == \
