@@ -1,0 +1,157 @@
+"""The demo's report: the paper's Table 1, label quality, per-class max recall, and the
+figures, from a finished demo folder. Reads results, never recomputes training."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .dataset import Dataset
+from .io_utils import write_json, write_text
+
+RANGES = ("0-30", "30-50", "50-80", "0-80")
+CLASSES = ("Car", "Truck", "Pedestrian", "Cyclist", "all")
+
+
+def _num(x) -> str:
+    return "-" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{x:.1f}"
+
+
+def ap_table(result: dict, iou: str = "0.25") -> str:
+    """Paper Table 1: one row a method, AP_BEV / AP_3D (R40) by range."""
+    head = "| method | " + " | ".join(RANGES) + " |\n|---|" + "---|" * len(RANGES) + "\n"
+    rows = []
+    for name, m in result["methods"].items():
+        cells = [f"{_num(m['ap_bev_r40'][iou][r])} / {_num(m['ap_3d_r40'][iou][r])}" for r in RANGES]
+        rows.append(f"| {name} | " + " | ".join(cells) + " |")
+    return head + "\n".join(rows) + "\n"
+
+
+def label_quality_table(result: dict, iou: str = "0.25") -> str:
+    head = "| labels | " + " | ".join(RANGES) + " |\n|---|" + "---|" * len(RANGES) + "\n"
+    rows = []
+    for name, m in result["methods"].items():
+        q = m["label_quality_bev"][iou]
+        rows.append(f"| {name} | " + " | ".join(f"{_num(q[r]['precision'])} / {_num(q[r]['recall'])}"
+                                               for r in RANGES) + " |")
+    return head + "\n".join(rows) + "\n"
+
+
+def max_recall_table(result: dict, iou: str = "0.25", rng: str = "0-80") -> str:
+    head = "| method | " + " | ".join(CLASSES) + " |\n|---|" + "---|" * len(CLASSES) + "\n"
+    rows = []
+    for name, m in result["methods"].items():
+        mr = m["max_recall_bev"][iou]
+        rows.append(f"| {name} | " + " | ".join(_num(mr.get(c, {}).get(rng)) for c in CLASSES) + " |")
+    return head + "\n".join(rows) + "\n"
+
+
+def ap(result: dict, name: str, metric="ap_bev_r40", iou="0.25", rng="0-80") -> float:
+    return float(result["methods"][name][metric][iou][rng])
+
+
+def findings(test: dict, quality: dict, rounds: int) -> list[tuple[str, bool, str]]:
+    """The paper's claims, checked on this run: (claim, holds, numbers)."""
+    k = f"MODEST (R{rounds})"
+    p_mod = quality["methods"]["MODEST seeds"]["label_quality_bev"]["0.25"]["0-80"]["precision"]
+    p_pp = quality["methods"]["MODEST-PP seeds"]["label_quality_bev"]["0.25"]["0-80"]["precision"]
+    r0, pp0, sup = ap(test, "MODEST (R0)"), ap(test, "MODEST-PP (R0)"), ap(test, "Supervised")
+    out = [("MODEST seeds are more precise than MODEST-PP seeds (BEV IoU 0.25, 0-80 m)",
+            p_mod > p_pp, f"{p_mod:.1f} vs {p_pp:.1f}"),
+           ("MODEST (R0) above MODEST-PP (R0) (AP_BEV @ 0.25, 0-80 m)", r0 > pp0, f"{r0:.1f} vs {pp0:.1f}")]
+    if rounds > 0:
+        rk = ap(test, k)
+        out += [(f"{k} above MODEST (R0)", rk > r0, f"{rk:.1f} vs {r0:.1f}"),
+                (f"{k} reaches >= 80% of supervised", rk >= 0.8 * sup,
+                 f"{rk:.1f} vs {sup:.1f} ({100 * rk / sup if sup else float('nan'):.0f}%)")]
+    return out
+
+
+def round_curve(work: Path, metric="ap_bev_r40", iou="0.25", rng="0-80") -> list[float]:
+    ys = []
+    for d in sorted(Path(work).glob("round_*")):
+        ev = d / "eval.json"
+        if not ev.is_file():
+            break
+        res = json.loads(ev.read_text())
+        ys.append(float(next(iter(res["methods"].values()))[metric][iou][rng]))
+    return ys
+
+
+def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, timings: dict | None = None) -> Path:
+    """Evaluate the demo's label sets and detections and write ``out/report.md`` + PNGs."""
+    from . import plots
+    from .evaluation import evaluate
+    from .reference.pseudo_labels import filter_pseudo_labels
+
+    out, work = Path(out), Path(work)
+    ds = Dataset(data)
+    k = rounds
+    detections = {"MODEST-PP (R0)": work / "modest-pp" / "round_00" / "pred_test",
+                  "MODEST (R0)": work / "modest" / "round_00" / "pred_test"}
+    if k > 0:
+        detections[f"MODEST (R{k})"] = work / "modest" / f"round_{k:02d}" / "pred_test"
+    detections["Supervised"] = work / "supervised" / "round_00" / "pred_test"
+    test = evaluate({n: str(p) for n, p in detections.items()}, data=str(data), split="test")
+    write_json(out / "eval_test.json", test)
+
+    # Label quality on train: seeds, then the pseudo-labels each model would hand on.
+    # selftrain's WORK/data is DATA with the train split cut to the seeded frames.
+    view = work / "modest" / "data"
+    frames = Dataset(view).split("train")
+    labels = {"MODEST-PP seeds": seeds["modest-pp"], "MODEST seeds": seeds["modest"]}
+    for r in sorted({0, k}):
+        nxt = work / "modest" / f"round_{r + 1:02d}" / "labels"
+        if nxt.is_dir():  # what selftrain itself handed on to the next round
+            labels[f"after R{r}"] = nxt
+            continue
+        # the last round's pseudo-labels, filtered with the settings selftrain used
+        options = json.loads((work / "modest" / "selftrain.json").read_text()).get("filter_options", {})
+        pl = out / "pseudo_labels" / f"after_R{r}"
+        filter_pseudo_labels(view, work / "modest" / f"round_{r:02d}" / "pred_train", pl, split="train",
+                             overwrite=True, progress=False, **options)
+        labels[f"after R{r}"] = pl
+    quality = evaluate({n: str(p) for n, p in labels.items()}, data=str(data), split="train", frames=frames)
+    write_json(out / "eval_labels_train.json", quality)
+
+    figs = out / "figures"
+    train = ds.split("train")
+    hist = plots.plot_pp_histogram(ds, frames[:: max(1, len(frames) // 60)], figs / "pp_histogram.png")
+    curve = round_curve(work / "modest")
+    plots.plot_ap_vs_round({"MODEST": curve}, figs / "ap_vs_round.png",
+                           reference={"supervised": ap(test, "Supervised"),
+                                      "MODEST-PP (R0)": ap(test, "MODEST-PP (R0)")})
+    by_gt = sorted(frames, key=lambda f: -len(ds.labels(f)))[:scenes]
+    bev = []
+    for fid in by_gt:
+        png = figs / f"bev_{fid}.png"
+        plots.plot_bev(ds, fid, png, label_dirs={"seeds": seeds["modest"],
+                                                  "detections": work / "modest" / f"round_{k:02d}" / "pred_train"})
+        bev.append(png)
+
+    claims = findings(test, quality, k)
+    md = ["# modest-bench demo report", "",
+          f"Dataset: `{data}` ({len(train)} train / {len(ds.split('test'))} test frames), "
+          f"{k} self-training rounds. All numbers are percentages; AP is KITTI R40, single class Dynamic, "
+          "camera-z ranges in hard mode (PROTOCOL.md).", "",
+          "## Findings of the paper, checked here", ""]
+    md += [f"- {'holds' if ok else 'does NOT hold'}: {claim} — {nums}" for claim, ok, nums in claims]
+    md += ["", "## Table 1: detection on test, AP_BEV / AP_3D, IoU 0.25", "", ap_table(test, "0.25"),
+           "## The same at IoU 0.5", "", ap_table(test, "0.5"),
+           "## Label quality on train: precision / recall at BEV IoU 0.25", "", label_quality_table(quality, "0.25"),
+           "## Max recall per class on test (BEV IoU 0.25, 0-80 m)", "", max_recall_table(test), "",
+           "## PP score of mobile-object points vs background (paper Fig. 4)", "",
+           f"Mean PP score: objects {hist['object_mean']:.2f}, background {hist['background_mean']:.2f}.", "",
+           "![PP histogram](figures/pp_histogram.png)", "",
+           "## AP vs round (paper Fig. 6)", "", "![AP vs round](figures/ap_vs_round.png)", "",
+           "## Scenes: points coloured by PP score, GT (green), seeds (orange), detections (red)", ""]
+    md += [f"![{p.stem}](figures/{p.name})" for p in bev]
+    if timings:
+        md += ["", "## Time per stage (s)", "", "| stage | s |", "|---|---|"]
+        md += [f"| {s} | {v:.0f} |" for s, v in timings.items()]
+    report = out / "report.md"
+    write_text(report, "\n".join(md) + "\n")
+    write_json(out / "findings.json", [{"claim": c, "holds": bool(ok), "numbers": n} for c, ok, n in claims])
+    return report

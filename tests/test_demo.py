@@ -1,0 +1,96 @@
+"""The main job as a user runs it, on the tiny world: one end-to-end run, then a rerun
+that must resume without retraining; the report must say what the evaluator says."""
+
+import json
+import os
+
+import pytest
+
+from modest_bench.cli import main
+from modest_bench.evaluation import evaluate
+from modest_bench.report import findings
+
+
+def run(args) -> int:
+    try:
+        main(args)
+    except SystemExit as e:
+        return e.code or 0
+    return 0
+
+
+@pytest.fixture(scope="module")
+def demo_out(tmp_path_factory, tiny_lyft_raw):
+    out = tmp_path_factory.mktemp("demo") / "out"
+    out.mkdir()
+    os.symlink(tiny_lyft_raw, out / "raw")  # the session's tiny world: no second synth
+    code = run(["demo", "--preset", "tiny", "--rounds", "1", "--out", str(out), "--workers", "2",
+                "--epochs", "1"])
+    assert code == 0
+    return out
+
+
+def test_report_rows_are_the_evaluators_numbers(demo_out):
+    work = demo_out / "work"
+    preds = {"MODEST-PP (R0)": work / "modest-pp" / "round_00" / "pred_test",
+             "MODEST (R0)": work / "modest" / "round_00" / "pred_test",
+             "MODEST (R1)": work / "modest" / "round_01" / "pred_test",
+             "Supervised": work / "supervised" / "round_00" / "pred_test"}
+    fresh = evaluate({k: str(v) for k, v in preds.items()}, data=str(demo_out / "data"), split="test")
+    saved = json.loads((demo_out / "eval_test.json").read_text())
+    report = (demo_out / "report.md").read_text()
+    for name in preds:
+        for metric in ("ap_bev_r40", "ap_3d_r40"):
+            assert saved["methods"][name][metric] == fresh["methods"][name][metric]
+        row = next(line for line in report.splitlines() if line.startswith(f"| {name} |"))
+        bev = fresh["methods"][name]["ap_bev_r40"]["0.25"]["0-80"]
+        assert row.split("|")[5].strip().startswith(f"{bev:.1f} /")
+    quality = json.loads((demo_out / "eval_labels_train.json").read_text())
+    frames = sorted(json.loads((demo_out / "seeds" / "modest" / "manifest.json").read_text())["frames"])
+    seeds = evaluate({"MODEST seeds": str(demo_out / "seeds" / "modest")}, data=str(demo_out / "data"),
+                     split="train", frames=frames)
+    q = seeds["methods"]["MODEST seeds"]["label_quality_bev"]["0.25"]["0-80"]
+    assert quality["methods"]["MODEST seeds"]["label_quality_bev"]["0.25"]["0-80"] == q
+    assert q["precision"] > 0
+    assert f"| MODEST seeds | " in report and f"{q['precision']:.1f} / {q['recall']:.1f} |" in report
+    for png in ("pp_histogram.png", "ap_vs_round.png"):
+        assert (demo_out / "figures" / png).stat().st_size > 1000
+
+
+def test_rows_learn_from_the_same_frames(demo_out):
+    seeds = demo_out / "seeds"
+    frames = sorted(json.loads((seeds / "modest" / "manifest.json").read_text())["frames"])
+    assert frames and sorted(json.loads((seeds / "modest-pp" / "manifest.json").read_text())["frames"]) == frames
+    gt = sorted(p.stem for p in (seeds / "gt").glob("*.txt"))
+    assert gt == frames
+    for fid in frames:
+        assert (seeds / "gt" / f"{fid}.txt").read_text() == \
+            (demo_out / "data" / "training" / "label_2" / f"{fid}.txt").read_text()
+
+
+def test_findings_follow_the_numbers(demo_out):
+    test = json.loads((demo_out / "eval_test.json").read_text())
+    quality = json.loads((demo_out / "eval_labels_train.json").read_text())
+    saved = json.loads((demo_out / "findings.json").read_text())
+    assert [f["holds"] for f in saved] == [ok for _, ok, _ in findings(test, quality, 1)]
+    p = {n: quality["methods"][n]["label_quality_bev"]["0.25"]["0-80"]["precision"]
+         for n in ("MODEST seeds", "MODEST-PP seeds")}
+    assert saved[0]["holds"] == (p["MODEST seeds"] > p["MODEST-PP seeds"])
+
+
+def test_rerun_resumes_without_retraining(demo_out):
+    done = sorted((demo_out / "work").glob("*/round_*/DONE"))
+    assert len(done) == 4  # MODEST R0, R1; MODEST-PP R0; supervised R0
+    before = {p: p.stat().st_mtime_ns for p in done}
+    report = (demo_out / "report.md").read_text()
+    assert run(["demo", "--preset", "tiny", "--rounds", "1", "--out", str(demo_out), "--workers", "2",
+                "--epochs", "1"]) == 0
+    assert {p: p.stat().st_mtime_ns for p in done} == before
+    strip = lambda s: s.split("## Time per stage")[0]  # noqa: E731
+    assert strip((demo_out / "report.md").read_text()) == strip(report)
+
+
+def test_bad_options_exit_2(tmp_path):
+    assert run(["demo", "--preset", "huge", "--out", str(tmp_path / "x")]) == 2
+    assert run(["demo", "--rounds", "-1", "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
