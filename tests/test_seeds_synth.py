@@ -64,3 +64,21 @@ def test_fast_equals_reference_on_a_synthetic_frame(tiny_lyft_pp, tiny_lyft_seed
         ref, info_r = seeds_for_frame(pts, tau, ds.calib(fid), ds.image_size(fid), p, fast=False)
         assert info_f == info_r, f"{variant} frame {fid}"
         np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-5, err_msg=f"{variant} frame {fid}")
+
+
+def test_cli_frames_of_seeds_the_same_frames(both_variants, tiny_lyft_pp, tmp_path):
+    from click.testing import CliRunner
+
+    from modest_bench.cli import cli
+
+    frames, modest, pp = both_variants
+    out = tmp_path / "pp"
+    r = CliRunner().invoke(cli, ["seeds", "--data", str(tiny_lyft_pp), "--out", str(out), "--variant",
+                                 "modest-pp", "--frames-of", str(modest), "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.stem for p in out.glob("*.txt")) == frames
+    for fid in frames:  # the same labels as the library call with frames=
+        assert (out / f"{fid}.txt").read_bytes() == (pp / f"{fid}.txt").read_bytes()
+    r = CliRunner().invoke(cli, ["seeds", "--data", str(tiny_lyft_pp), "--out", str(tmp_path / "x"),
+                                 "--variant", "modest-pp", "--frames-of", str(tmp_path)])
+    assert r.exit_code == 2 and "manifest.json" in r.output

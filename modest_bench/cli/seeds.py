@@ -17,13 +17,23 @@ from .options import data_option, executor_options, seed_option, split_option
 @executor_options
 @seed_option
 @click.option("--overwrite", is_flag=True, help="Redo every frame even when OUT's manifest matches.")
-def seeds(data, out, variant, split, workers, executor, ray_address, seed, overwrite):
+@click.option("--frames-of", "frames_of", type=click.Path(exists=True, file_okay=False), default=None,
+              help="Seed only the frames another seed folder holds (its manifest's frames): e.g. the "
+                   "MODEST-PP baseline on exactly the frames MODEST could seed.")
+def seeds(data, out, variant, split, workers, executor, ray_address, seed, overwrite, frames_of):
     """Seed boxes for every frame of a split of DATA (resumable: a rerun with the same
     parameters skips finished frames)."""
     from ..reference.seeds import generate_seeds, read_seeds_manifest
 
+    frames = None
+    if frames_of:
+        other = read_seeds_manifest(frames_of)
+        if other is None:
+            raise click.BadParameter(f"{frames_of} has no manifest.json (not a seeds folder)",
+                                     param_hint="--frames-of")
+        frames = sorted(other["frames"])
     path = generate_seeds(data, out, variant=variant, split=split, workers=workers, executor=executor,
-                          ray_address=ray_address, overwrite=overwrite, seed=seed)
+                          ray_address=ray_address, overwrite=overwrite, seed=seed, frames=frames)
     manifest = read_seeds_manifest(path)
     n_frames, n_seeds = len(manifest["frames"]), sum(manifest["frames"].values())
     click.echo(f"{n_seeds} {variant} seeds in {n_frames} frames -> {path}")
