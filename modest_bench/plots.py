@@ -46,9 +46,11 @@ def frame_pp(data: Dataset, frame_id: str):
 
 
 def plot_bev(data, frame_id: str, out, label_dirs: dict | None = None, gt: str | None = "label_2",
-             pp: bool = True, xlim=(0.0, 80.0), ylim=(-40.0, 40.0), title: str | None = None) -> dict:
+             pp: bool = True, xlim=(0.0, 80.0), ylim=(-40.0, 40.0), title: str | None = None,
+             min_score: float = 0.3) -> dict:
     """Bird's-eye view of one frame: points (coloured by PP score when available) and
-    the boxes of each label set. ``label_dirs`` maps a legend name to a label folder.
+    the boxes of each label set. ``label_dirs`` maps a legend name to a label folder;
+    boxes of scored sets (predictions) below ``min_score`` are left out.
     Returns {name: number of boxes drawn}."""
     data = data if isinstance(data, Dataset) else Dataset(data)
     plt = _pyplot()
@@ -58,11 +60,11 @@ def plot_bev(data, frame_id: str, out, label_dirs: dict | None = None, gt: str |
     tau = frame_pp(data, frame_id) if pp else None
     fig, ax = plt.subplots(figsize=(7, 7))
     if tau is not None:
-        sc = ax.scatter(pts[keep, 1], pts[keep, 0], c=tau[keep], s=0.3, cmap="viridis", vmin=0, vmax=1,
+        sc = ax.scatter(pts[keep, 1], pts[keep, 0], c=tau[keep], s=1.0, cmap="viridis", vmin=0, vmax=1,
                         linewidths=0)
         fig.colorbar(sc, ax=ax, fraction=0.035, label="PP score (persistence)")
     else:
-        ax.scatter(pts[keep, 1], pts[keep, 0], c="0.45", s=0.3, linewidths=0)
+        ax.scatter(pts[keep, 1], pts[keep, 0], c="0.45", s=1.0, linewidths=0)
     sets = {}
     if gt:
         sets["GT"] = data.labels(frame_id, gt)
@@ -70,7 +72,8 @@ def plot_bev(data, frame_id: str, out, label_dirs: dict | None = None, gt: str |
         path = Path(d) / f"{frame_id}.txt"
         if not path.is_file():
             raise ContractError(f"frame {frame_id}: no labels in {name!r}", path)
-        sets[name] = read_labels(path)
+        labels = read_labels(path)
+        sets[name] = labels if labels.score is None else labels.subset(labels.score >= min_score)
     drawn = {}
     for i, (name, labels) in enumerate(sets.items()):
         colour = COLOURS.get(name, CYCLE[i % len(CYCLE)])
@@ -78,6 +81,7 @@ def plot_bev(data, frame_id: str, out, label_dirs: dict | None = None, gt: str |
         for j, c in enumerate(corners_lidar(boxes)[:, :4, :2]):
             ring = np.vstack([c, c[:1]])
             ax.plot(ring[:, 1], ring[:, 0], color=colour, lw=1.2, label=name if j == 0 else None)
+            ax.plot(c[[3, 0], 1], c[[3, 0], 0], color=colour, lw=2.4)  # the front edge shows the heading
         drawn[name] = len(boxes)
     ax.set_xlim(ylim[1], ylim[0])  # LiDAR y points left: draw it leftwards
     ax.set_ylim(*xlim)

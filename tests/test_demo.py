@@ -6,17 +6,11 @@ import os
 
 import pytest
 
-from modest_bench.cli import main
+from helpers import run_cli
 from modest_bench.evaluation import evaluate
 from modest_bench.report import findings
 
 
-def run(args) -> int:
-    try:
-        main(args)
-    except SystemExit as e:
-        return e.code or 0
-    return 0
 
 
 @pytest.fixture(scope="module")
@@ -24,8 +18,8 @@ def demo_out(tmp_path_factory, tiny_lyft_raw):
     out = tmp_path_factory.mktemp("demo") / "out"
     out.mkdir()
     os.symlink(tiny_lyft_raw, out / "raw")  # the session's tiny world: no second synth
-    code = run(["demo", "--preset", "tiny", "--rounds", "1", "--out", str(out), "--workers", "2",
-                "--epochs", "1"])
+    code = run_cli(["demo", "--preset", "tiny", "--rounds", "1", "--out", str(out), "--workers", "2",
+                "--epochs", "1"]).code
     assert code == 0
     return out
 
@@ -83,14 +77,14 @@ def test_rerun_resumes_without_retraining(demo_out):
     assert len(done) == 4  # MODEST R0, R1; MODEST-PP R0; supervised R0
     before = {p: p.stat().st_mtime_ns for p in done}
     report = (demo_out / "report.md").read_text()
-    assert run(["demo", "--preset", "tiny", "--rounds", "1", "--out", str(demo_out), "--workers", "2",
-                "--epochs", "1"]) == 0
+    assert run_cli(["demo", "--preset", "tiny", "--rounds", "1", "--out", str(demo_out), "--workers", "2",
+                "--epochs", "1"]).code == 0
     assert {p: p.stat().st_mtime_ns for p in done} == before
     strip = lambda s: s.split("## Time per stage")[0]  # noqa: E731
     assert strip((demo_out / "report.md").read_text()) == strip(report)
 
 
 def test_bad_options_exit_2(tmp_path):
-    assert run(["demo", "--preset", "huge", "--out", str(tmp_path / "x")]) == 2
-    assert run(["demo", "--rounds", "-1", "--out", str(tmp_path / "x")]) == 2
+    assert run_cli(["demo", "--preset", "huge", "--out", str(tmp_path / "x")]).code == 2
+    assert run_cli(["demo", "--rounds", "-1", "--out", str(tmp_path / "x")]).code == 2
     assert not (tmp_path / "x").exists()

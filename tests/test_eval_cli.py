@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from modest_bench.cli import main
+from helpers import run_cli
 from modest_bench.evaluation import evaluate, latex_table, markdown_table
 from modest_bench.kitti import Labels, write_labels
 from test_eval_slow import assert_close, random_world, slow_evaluate
@@ -59,14 +59,6 @@ def world(tmp_path_factory):
     return {"root": root, "gt": gt, "pred": pred, "pred_b": pred_b, "frames": frames, "data": data}
 
 
-def run_cli(args, capsys):
-    try:
-        main([str(a) for a in args])
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def tree_hash(folder: Path) -> str:

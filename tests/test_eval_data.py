@@ -9,19 +9,11 @@ import json
 import numpy as np
 import pytest
 
-from modest_bench.cli import main
+from helpers import run_cli
 from modest_bench.dataset import Dataset
 from modest_bench.kitti import write_labels
 
 
-def run_cli(args, capsys):
-    try:
-        main([str(a) for a in args])
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def expected_r40(n_gt: int) -> float:

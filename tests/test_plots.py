@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 from scipy.spatial import Delaunay
 
-from modest_bench.cli import main
+from helpers import run_cli
 from modest_bench.dataset import Dataset
 from modest_bench.geometry import corners_lidar, labels_to_lidar
 from modest_bench.plots import plot_ap_vs_round, plot_bev, pp_object_background
@@ -47,31 +47,24 @@ def test_plot_bev_draws_every_box(tiny_lyft_pp, tiny_lyft_seeds, tmp_path):
     assert _is_picture(tmp_path / "bev.png")
 
 
-def run(args) -> int:
-    """The console entry point as a user runs it; returns the exit code."""
-    try:
-        main(args)
-    except SystemExit as e:
-        return e.code or 0
-    return 0
 
 
 def test_plot_cli(tiny_lyft_pp, tiny_lyft_seeds, tmp_path, capsys):
     ds = Dataset(tiny_lyft_pp)
     fid = _frames_with_pp(ds)[0]
-    assert run(["plot", "bev", "--data", str(ds.root), "--frame", fid, "--labels", f"seeds={tiny_lyft_seeds}",
-              "--out", str(tmp_path / "a.png")]) == 0 and _is_picture(tmp_path / "a.png")
-    assert run(["plot", "pp-hist", "--data", str(ds.root), "--out", str(tmp_path / "h.png")]) == 0
+    assert run_cli(["plot", "bev", "--data", str(ds.root), "--frame", fid, "--labels", f"seeds={tiny_lyft_seeds}",
+              "--out", str(tmp_path / "a.png")]).code == 0 and _is_picture(tmp_path / "a.png")
+    assert run_cli(["plot", "pp-hist", "--data", str(ds.root), "--out", str(tmp_path / "h.png")]).code == 0
     stats = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert stats["object_mean"] < stats["background_mean"] and _is_picture(tmp_path / "h.png")
     # a label folder without the frame's file: one line, exit 2, no picture
     empty = tmp_path / "empty"
     empty.mkdir()
-    assert run(["plot", "bev", "--data", str(ds.root), "--frame", fid, "--labels", f"x={empty}",
-              "--out", str(tmp_path / "b.png")]) == 2 and not (tmp_path / "b.png").exists()
+    assert run_cli(["plot", "bev", "--data", str(ds.root), "--frame", fid, "--labels", f"x={empty}",
+              "--out", str(tmp_path / "b.png")]).code == 2 and not (tmp_path / "b.png").exists()
     assert fid in capsys.readouterr().err
-    assert run(["plot", "bev", "--data", str(ds.root), "--frame", fid, "--labels", "nonsense",
-              "--out", str(tmp_path / "c.png")]) == 2
+    assert run_cli(["plot", "bev", "--data", str(ds.root), "--frame", fid, "--labels", "nonsense",
+              "--out", str(tmp_path / "c.png")]).code == 2
 
 
 def test_ap_vs_round_picture(tmp_path):

@@ -11,7 +11,7 @@ import pickle
 import numpy as np
 import pytest
 
-from modest_bench.cli import main
+from helpers import run_cli
 from modest_bench.errors import ContractError
 from modest_bench.evaluation.loading import load_predictions, load_result_pkl, read_frame_list
 from modest_bench.kitti import Labels, write_labels
@@ -21,14 +21,6 @@ FRAMES = ["000000", "000001", "000002"]
 GOOD = "Car 0.0 0 0.1 0.0 0.0 10.0 10.0 1.5 1.8 4.2 1.0 1.6 12.0 0.3 0.8\n"
 
 
-def run_cli(args, capsys):
-    try:
-        main([str(a) for a in args])
-        code = 0
-    except SystemExit as e:
-        code = e.code
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 @pytest.fixture
