@@ -100,10 +100,12 @@ class BEVDetector:
     """
 
     name = "bev"
-    #: predictions below this score do not become pseudo-labels in self-training: on the demo
+    #: predictions below this score do not become pseudo-labels in self-training. On the demo
     #: world R0's train predictions at >= 0.2 have BEV-IoU-0.25 precision 82 % / recall 33 %
-    #: after the PP filter, against 63 % / 35 % at >= 0.1 (the seeds: 83 % / 25 %)
-    pseudo_label_min_score = 0.2
+    #: after the PP filter, against 63 % / 35 % at >= 0.1 (the seeds: 83 % / 25 %); but at 0.2
+    #: precision decays round after round (79 -> 63 % by R3) and AP_BEV@0.25 stalls (R0 40.8,
+    #: R3 39.8), while at 0.4 the rounds improve (R1 45.9, R2 48.1, R3 44.7).
+    pseudo_label_min_score = 0.4
 
     def __init__(self, epochs: int = 8, batch_size: int = 4, lr: float = 3e-3, weight_decay: float = 1e-4,
                  cell: float = 0.5, stride: int = 2, x_range=(0.0, 84.0), y_range=(-48.0, 48.0),
