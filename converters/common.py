@@ -72,6 +72,23 @@ def map_category(name: str, class_map: dict):
     return None
 
 
+def collect_annotations(get, tokens, class_map: dict):
+    """World-frame boxes of the mobile classes among a sample's annotation tokens, read
+    through an SDK's ``get``. Returns (centres, sizes wlh, quaternions wxyz, classes, tokens)."""
+    centre, wlh, quat, types, kept = [], [], [], [], []
+    for token in tokens:
+        ann = get("sample_annotation", token)
+        cls = map_category(ann["category_name"], class_map)
+        if cls is None:
+            continue
+        centre.append(ann["translation"])
+        wlh.append(ann["size"])
+        quat.append(ann["rotation"])
+        types.append(cls)
+        kept.append(token)
+    return centre, wlh, quat, types, kept
+
+
 # ----------------------------------------------------------------------------- geometry
 def rigid(rotation_wxyz, translation) -> np.ndarray:
     """4x4 transform of a calibrated_sensor / ego_pose record."""

@@ -15,7 +15,7 @@ import numpy as np
 
 from modest_bench.errors import ConfigError, ContractError, DataError
 
-from .common import LYFT_CLASSES, camera_calib, lidar_frame, map_category, run_conversion
+from .common import LYFT_CLASSES, camera_calib, collect_annotations, lidar_frame, run_conversion
 from .kitti_writer import FrameJob
 from .traversals import HEADING_TOL_DEG, TraversalParams
 
@@ -91,17 +91,7 @@ def _job(ds, scene, sample, lidar, camera, planes) -> FrameJob:
     lidar_cs = ds.get("calibrated_sensor", sd["calibrated_sensor_token"])
     cam_cs = ds.get("calibrated_sensor", cam_sd["calibrated_sensor_token"])
     rot, pose = lidar_frame(lidar_cs, ds.get("ego_pose", sd["ego_pose_token"]))
-    centre, wlh, quat, types, anns = [], [], [], [], []
-    for ann_token in sample["anns"]:
-        ann = ds.get("sample_annotation", ann_token)
-        cls = map_category(ann["category_name"], LYFT_CLASSES)
-        if cls is None:
-            continue
-        centre.append(ann["translation"])
-        wlh.append(ann["size"])
-        quat.append(ann["rotation"])
-        types.append(cls)
-        anns.append(ann_token)
+    centre, wlh, quat, types, anns = collect_annotations(ds.get, sample["anns"], LYFT_CLASSES)
     size = (int(cam_sd.get("width") or 0), int(cam_sd.get("height") or 0))
     if min(size) <= 0:
         raise DataError(f"{where}: {camera} sample_data has no width/height")

@@ -17,7 +17,7 @@ import numpy as np
 
 from modest_bench.errors import ConfigError, ContractError, DataError
 
-from .common import NUSCENES_CLASSES, camera_calib, lidar_frame, map_category, run_conversion
+from .common import NUSCENES_CLASSES, camera_calib, collect_annotations, lidar_frame, run_conversion
 from .kitti_writer import FrameJob
 from .lyft import TABLES
 from .traversals import HEADING_TOL_DEG, TraversalParams
@@ -105,17 +105,8 @@ def _job(nusc, scene, sd, camera, planes) -> FrameJob:
     cam_cs = nusc.get("calibrated_sensor", cam_sd["calibrated_sensor_token"])
     rot, pose = lidar_frame(lidar_cs, nusc.get("ego_pose", sd["ego_pose_token"]))
     key = bool(sd["is_key_frame"])
-    centre, wlh, quat, types = [], [], [], []
-    if key:
-        for ann_token in sample["anns"]:
-            ann = nusc.get("sample_annotation", ann_token)
-            cls = map_category(ann["category_name"], NUSCENES_CLASSES)
-            if cls is None:
-                continue
-            centre.append(ann["translation"])
-            wlh.append(ann["size"])
-            quat.append(ann["rotation"])
-            types.append(cls)
+    # sweeps carry no annotations: only keyframes are labelled
+    centre, wlh, quat, types, _ = collect_annotations(nusc.get, sample["anns"] if key else [], NUSCENES_CLASSES)
     size = (int(cam_sd.get("width") or 0), int(cam_sd.get("height") or 0))
     if min(size) <= 0:
         raise DataError(f"scene {scene['name']}, sample {sample['token']}: {camera} has no width/height")
