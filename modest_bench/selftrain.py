@@ -184,7 +184,7 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
         Evaluation protocol (default: ``modest-nuscenes`` for nuScenes data, else ``modest-lyft``).
     filter_options : dict, optional
         Extra keyword options of ``filter_pseudo_labels`` (percentile, gamma, nms_iou, min_score).
-        ``min_score`` defaults to the detector's ``pseudo_label_min_score`` attribute (bev: 0.4;
+        ``min_score`` defaults to the detector's ``pseudo_label_min_score`` attribute (bev: 0.3;
         0 when absent).
 
     Returns

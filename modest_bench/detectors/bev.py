@@ -100,12 +100,12 @@ class BEVDetector:
     """
 
     name = "bev"
-    #: predictions below this score do not become pseudo-labels in self-training. On the demo
-    #: world R0's train predictions at >= 0.2 have BEV-IoU-0.25 precision 82 % / recall 33 %
-    #: after the PP filter, against 63 % / 35 % at >= 0.1 (the seeds: 83 % / 25 %); but at 0.2
-    #: precision decays round after round (79 -> 63 % by R3) and AP_BEV@0.25 stalls (R0 40.8,
-    #: R3 39.8), while at 0.4 the rounds improve (R1 45.9, R2 48.1, R3 44.7).
-    pseudo_label_min_score = 0.4
+    #: predictions below this score do not become pseudo-labels in self-training. Measured on
+    #: the demo world from one R0 (pseudo-label P/R at BEV IoU 0.25, 0-80 m; AP_BEV@0.25 of R3):
+    #: at 0.2 precision decays round after round (79 -> 63 %, AP 40.8 -> 39.8); at 0.4 the labels
+    #: become too few (recall 20 -> 13 %, AP 44.7); at 0.3 both rise every round (84/27 ->
+    #: 92/36 %) and AP goes 40.8 -> 45.2 -> 48.6 -> 48.3.
+    pseudo_label_min_score = 0.3
 
     def __init__(self, epochs: int = 8, batch_size: int = 4, lr: float = 3e-3, weight_decay: float = 1e-4,
                  cell: float = 0.5, stride: int = 2, x_range=(0.0, 84.0), y_range=(-48.0, 48.0),
