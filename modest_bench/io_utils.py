@@ -52,6 +52,19 @@ def write_jsonl(path, rows) -> None:
     write_text(path, "".join(json.dumps(r) + "\n" for r in rows))
 
 
+def read_json_if_exists(path):
+    """The JSON document at ``path``, or None when there is no file; bad JSON names the file."""
+    from .errors import ContractError
+
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ContractError(f"not valid JSON ({e.msg})", path) from None
+
+
 def read_jsonl(path) -> list:
     from .errors import ContractError
 

@@ -6,46 +6,30 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 
 from .dataset import Dataset
+from .evaluation.tables import table_rows
 from .io_utils import write_json, write_text
 
-RANGES = ("0-30", "30-50", "50-80", "0-80")
-CLASSES = ("Car", "Truck", "Pedestrian", "Cyclist", "all")
 
-
-def _num(x) -> str:
-    return "-" if x is None or (isinstance(x, float) and np.isnan(x)) else f"{x:.1f}"
+def _markdown(result: dict, kind: str, iou: str, first: str) -> str:
+    """One of the evaluator's table kinds, headed by ``first`` instead of a title."""
+    _, header, rows = table_rows(result, kind, iou)
+    lines = ["| " + " | ".join([first] + header[1:]) + " |", "|---|" + "---|" * (len(header) - 1)]
+    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows]) + "\n"
 
 
 def ap_table(result: dict, iou: str = "0.25") -> str:
     """Paper Table 1: one row a method, AP_BEV / AP_3D (R40) by range."""
-    head = "| method | " + " | ".join(RANGES) + " |\n|---|" + "---|" * len(RANGES) + "\n"
-    rows = []
-    for name, m in result["methods"].items():
-        cells = [f"{_num(m['ap_bev_r40'][iou][r])} / {_num(m['ap_3d_r40'][iou][r])}" for r in RANGES]
-        rows.append(f"| {name} | " + " | ".join(cells) + " |")
-    return head + "\n".join(rows) + "\n"
+    return _markdown(result, "ap", iou, "method")
 
 
 def label_quality_table(result: dict, iou: str = "0.25") -> str:
-    head = "| labels | " + " | ".join(RANGES) + " |\n|---|" + "---|" * len(RANGES) + "\n"
-    rows = []
-    for name, m in result["methods"].items():
-        q = m["label_quality_bev"][iou]
-        rows.append(f"| {name} | " + " | ".join(f"{_num(q[r]['precision'])} / {_num(q[r]['recall'])}"
-                                               for r in RANGES) + " |")
-    return head + "\n".join(rows) + "\n"
+    return _markdown(result, "label_quality", iou, "labels")
 
 
-def max_recall_table(result: dict, iou: str = "0.25", rng: str = "0-80") -> str:
-    head = "| method | " + " | ".join(CLASSES) + " |\n|---|" + "---|" * len(CLASSES) + "\n"
-    rows = []
-    for name, m in result["methods"].items():
-        mr = m["max_recall_bev"][iou]
-        rows.append(f"| {name} | " + " | ".join(_num(mr.get(c, {}).get(rng)) for c in CLASSES) + " |")
-    return head + "\n".join(rows) + "\n"
+def max_recall_table(result: dict, iou: str = "0.25") -> str:
+    return _markdown(result, "max_recall", iou, "method")
 
 
 def ap(result: dict, name: str, metric="ap_bev_r40", iou="0.25", rng="0-80") -> float:

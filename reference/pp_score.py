@@ -57,7 +57,7 @@ from numba import njit
 from modest_bench.dataset import Dataset, Traversal
 from modest_bench.errors import ContractError, DataError, check_param
 from modest_bench.executors import map_frames
-from modest_bench.io_utils import save_npy, write_json
+from modest_bench.io_utils import read_json_if_exists, save_npy, write_json
 
 from .aggregate import RadiusIndex, ScanCache, aggregate_traversal, load_scan, scan_to_world
 
@@ -284,13 +284,7 @@ def _params(data: Dataset, radius: float) -> dict:
 
 def read_manifest(data) -> dict | None:
     """The ``pp_score/manifest.json`` of a dataset, or None when there is none."""
-    path = Path(data) / PP_DIR / MANIFEST
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ContractError(f"not valid JSON ({e.msg})", path) from None
+    return read_json_if_exists(Path(data) / PP_DIR / MANIFEST)
 
 
 def _wipe(out_dir: Path) -> None:

@@ -51,7 +51,7 @@ from modest_bench.dataset import Dataset
 from modest_bench.errors import ConfigError, ContractError, DataError, check_param
 from modest_bench.executors import map_frames
 from modest_bench.geometry import lidar_to_labels
-from modest_bench.io_utils import write_json
+from modest_bench.io_utils import read_json_if_exists, write_json
 from modest_bench.kitti import FRAME_ID_RE, write_labels
 
 from . import box_fit, cluster, filters, ground, graph
@@ -441,10 +441,4 @@ def _record_existing(out: Path, manifest: dict, todo) -> None:
 
 def read_seeds_manifest(out) -> dict | None:
     """``OUT/manifest.json`` of a seeds folder, or None."""
-    path = Path(out) / MANIFEST
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ContractError(f"not valid JSON ({e.msg})", path) from None
+    return read_json_if_exists(Path(out) / MANIFEST)

@@ -19,7 +19,7 @@ def _fmt(v) -> str:
     return "-" if v is None else f"{v:.1f}"
 
 
-def _rows(result: dict, kind: str, iou: str, interp: str):
+def table_rows(result: dict, kind: str, iou: str, interp: str = "r40"):
     """(title, header cells, rows of cells) of one table."""
     proto = result["protocol"]
     ranges = [f"{_n(lo)}-{_n(hi)}" for lo, hi in proto["ranges"]]
@@ -73,7 +73,7 @@ def markdown_table(result: dict, iou=None, interp: str | None = "r40",
     for kind in kinds:
         for key in ious:
             for ip in (interps if kind == "ap" else interps[:1]):
-                title, header, rows = _rows(result, kind, key, ip)
+                title, header, rows = table_rows(result, kind, key, ip)
                 out.append(f"**{title}**\n")
                 out.append("| " + " | ".join(header) + " |")
                 out.append("|" + "|".join(["---"] + ["---:"] * (len(header) - 1)) + "|")
@@ -94,7 +94,7 @@ def latex_table(result: dict, iou=None, interp: str | None = "r40", kinds=("ap",
     for kind in kinds:
         for key in ious:
             for ip in (interps if kind == "ap" else interps[:1]):
-                title, header, rows = _rows(result, kind, key, ip)
+                title, header, rows = table_rows(result, kind, key, ip)
                 out.append(f"% {title}")
                 out.append(r"\begin{tabular}{l|" + "c" * (len(header) - 1) + "}")
                 out.append(" & ".join(_tex(h) for h in header) + r" \\ \hline")
