@@ -12,13 +12,15 @@ Two implementations:
 * the fast path keeps every cloud in **world** coordinates, so one index serves every
   origin frame that looks at the same scans. :class:`ScanCache` keeps per-scan world
   clouds (an LRU keyed by the scan id and the files' stat), and :class:`RadiusIndex` is a
-  hashed uniform voxel grid (half-radius cells) over the union of every scan a run of
-  consecutive origin frames needs from one sequence, every point tagged with the scan
-  it came from; a query counts only the scans of its frame's traversal
-  (``group_mask``). Neighbouring origin frames of a sequence select mostly the same scans, so
-  one index is built for a run of them instead of one per frame and traversal.
+  grid of half-radius x-y columns, points sorted by column then z layer, over the union
+  of every scan a run of consecutive origin frames needs from one sequence, every point
+  tagged with the scan it came from; a query counts only the scans of its frame's
+  traversal (``group_mask``). Neighbouring origin frames of a sequence select mostly the
+  same scans, so one index is built for a run of them instead of one per frame and
+  traversal.
 
-The count is exact: ``|p - q|^2 <= r^2`` computed in float64 in the order
+The count is exact: a float32 pass decides every point farther than float32 rounding
+from ``r``, and the rest are decided by ``|p - q|^2 <= r^2`` in float64 in the order
 ``dx*dx + dy*dy + dz*dz``, which is how ``scipy.spatial.cKDTree.query_ball_point``
 decides (points at exactly ``r`` count).
 """
@@ -34,15 +36,19 @@ from numba import njit
 from modest_bench.dataset import Dataset, Traversal
 from modest_bench.errors import ContractError, DataError
 
-__all__ = ["load_scan", "scan_to_world", "aggregate_traversal", "ScanCache", "RadiusIndex"]
+__all__ = ["load_scan", "scan_to_world", "aggregate_traversal", "ScanCache", "RadiusIndex", "query_order"]
 
-#: bits per axis of a packed cell key; a grid spans at most 2**21 - 3 cells an axis
-_BITS = 21
-_AXIS_CELLS = (1 << _BITS) - 3
+#: a grid spans at most this many cells an axis (the query order packs 21 bits an axis)
+_AXIS_CELLS = (1 << 21) - 3
 #: the cell is this much larger than r / 2, so that float rounding of the cell
 #: coordinates can never put two points within ``r`` more than two cells apart
 _CELL_MARGIN = 1.0 + 1e-7
-_EMPTY = -1
+#: up to this many columns (x, y cells) over the bounding box, a dense offset table;
+#: beyond, only the occupied columns are kept, looked up by binary search
+_DENSE_COLUMNS = 1 << 24
+#: y is stored relative to blocks of this many columns: neighbouring columns of a row
+#: then share a frame and are checked as one run of points
+_Y_BLOCK = 32
 
 
 # ----------------------------------------------------------------------------- scans
@@ -78,18 +84,31 @@ def load_scan(data: Dataset, frame_id: str, role: str = "frame") -> tuple[np.nda
         raise DataError(f"{what}: {e}") from None
     if len(pts) == 0:
         raise DataError(f"{what}: empty scan (0 points)")
-    xyz = pts[:, :3]
-    finite = np.isfinite(xyz).all(axis=1)
-    if not finite.all():
-        bad = int(np.flatnonzero(~finite)[0])
+    xyz = np.ascontiguousarray(pts[:, :3])
+    if not np.isfinite(xyz.reshape(-1)).all():  # one flat pass; the row only on failure
+        bad = int(np.flatnonzero(~np.isfinite(xyz).all(axis=1))[0])
         raise DataError(f"{what}: point {bad} has NaN coordinates")
-    return np.ascontiguousarray(xyz), pose
+    return xyz, pose
+
+
+@njit(cache=True)
+def _rigid(xyz, pose, out):
+    for i in range(xyz.shape[0]):
+        x = np.float64(xyz[i, 0])
+        y = np.float64(xyz[i, 1])
+        z = np.float64(xyz[i, 2])
+        for k in range(3):
+            out[i, k] = pose[k, 0] * x + pose[k, 1] * y + pose[k, 2] * z + pose[k, 3]
 
 
 def scan_to_world(xyz: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """(N, 3) LiDAR-frame points -> (N, 3) float64 world points through a 4x4 pose."""
-    xyz = np.asarray(xyz, np.float64)
-    return xyz @ pose[:3, :3].T + pose[:3, 3]
+    xyz = np.ascontiguousarray(xyz)
+    if xyz.dtype not in (np.float32, np.float64):
+        xyz = xyz.astype(np.float64)
+    out = np.empty((len(xyz), 3), np.float64)
+    _rigid(xyz.reshape(-1, 3), np.ascontiguousarray(pose, np.float64), out)
+    return out
 
 
 def aggregate_traversal(data: Dataset, origin_id: str, traversal: Traversal,
@@ -190,144 +209,187 @@ class ScanCache:
 
 # ----------------------------------------------------------------------------- kernels
 @njit(cache=True)
-def _cell_coords(x, y, z, origin, inv_cell):
-    return (np.int64(np.floor((x - origin[0]) * inv_cell)),
-            np.int64(np.floor((y - origin[1]) * inv_cell)),
-            np.int64(np.floor((z - origin[2]) * inv_cell)))
+def _cell(v, lo, inv_cell):
+    return np.int64(np.floor((v - lo) * inv_cell))
 
 
 @njit(cache=True)
-def _pack(ix, iy, iz):
-    return (ix << 42) | (iy << 21) | iz
+def _build_columns(pts, origin, inv_cell, nx, ny, nz, col_keys):
+    """Sort points by (column, layer): a counting sort by layer, then a stable one by
+    column. ``col_keys`` empty: columns are dense ``ix * ny + iy``; otherwise the sorted
+    keys of the occupied columns, and a column is its position among them.
 
-
-@njit(cache=True)
-def _slot(key, shift):
-    # Fibonacci hashing on the packed key; uint64 throughout so numba never mixes in floats
-    return np.int64((np.uint64(key) * np.uint64(11400714819323198485)) >> np.uint64(shift))
-
-
-@njit(cache=True)
-def _lookup(table_keys, table_cells, shift, key):
-    mask = table_keys.shape[0] - 1
-    s = _slot(key, shift)
-    while True:
-        k = table_keys[s]
-        if k == key:
-            return table_cells[s]
-        if k == _EMPTY:
-            return -1
-        s = (s + 1) & mask
-
-
-@njit(cache=True)
-def _build_grid(xyz, groups, origin, inv_cell):
-    """Bucket points by cell. Returns (table_keys, table_cells, shift, start, sx, sy, sz,
-    sgroup): open-addressing hash of cell key -> cell number, the CSR offsets of the
-    cells (ncells + 1,), and the coordinates (one array an axis, for vector loads) and
-    groups of the points in cell order (stable within a cell)."""
-    n = xyz.shape[0]
-    keys = np.empty(n, np.int64)
+    Returns (start (ncols + 1,), perm (N,), px, py, pz float32, layer (N,) int32):
+    x relative to the point's column corner, y to the corner of its block of
+    ``_Y_BLOCK`` columns (so float32 keeps ~1e-7 m), z to the grid's origin."""
+    n = pts.shape[0]
+    a = 1.0 / inv_cell
+    dense = col_keys.shape[0] == 0
+    ncols = nx * ny if dense else col_keys.shape[0]
+    col = np.empty(n, np.int64)
+    per_layer = np.zeros(nz + 1, np.int64)
     for i in range(n):
-        ix, iy, iz = _cell_coords(xyz[i, 0], xyz[i, 1], xyz[i, 2], origin, inv_cell)
-        keys[i] = _pack(ix, iy, iz)
-    bits = 10
-    while (1 << bits) < 2 * max(n // 4, 1):
-        bits += 1
-    table_keys = np.full(1 << bits, _EMPTY, np.int64)
-    table_cells = np.empty(1 << bits, np.int64)
-    cell_of = np.empty(n, np.int64)
-    ncells = 0
+        key = _cell(pts[i, 0], origin[0], inv_cell) * ny + _cell(pts[i, 1], origin[1], inv_cell)
+        col[i] = key if dense else np.searchsorted(col_keys, key)
+        per_layer[_cell(pts[i, 2], origin[2], inv_cell) + 1] += 1
+    for k in range(nz):
+        per_layer[k + 1] += per_layer[k]
+    # by layer: few output streams, so the scatter stays in cache; the column goes along
+    # so that the next passes read it in order instead of at random
+    by_layer = np.empty(n, np.int64)
+    col_by_layer = np.empty(n, np.int64)
     for i in range(n):
-        key = keys[i]
-        mask = table_keys.shape[0] - 1
-        s = _slot(key, 64 - bits)
-        while table_keys[s] != _EMPTY and table_keys[s] != key:
-            s = (s + 1) & mask
-        if table_keys[s] == key:
-            cell_of[i] = table_cells[s]
-            continue
-        table_keys[s] = key
-        table_cells[s] = ncells
-        cell_of[i] = ncells
-        ncells += 1
-        if 2 * ncells > table_keys.shape[0]:
-            # grow: rehash every cell into a table twice the size
-            bits += 1
-            new_keys = np.full(1 << bits, _EMPTY, np.int64)
-            new_cells = np.empty(1 << bits, np.int64)
-            nmask = new_keys.shape[0] - 1
-            for t in range(table_keys.shape[0]):
-                k = table_keys[t]
-                if k == _EMPTY:
-                    continue
-                u = _slot(k, 64 - bits)
-                while new_keys[u] != _EMPTY:
-                    u = (u + 1) & nmask
-                new_keys[u] = k
-                new_cells[u] = table_cells[t]
-            table_keys = new_keys
-            table_cells = new_cells
-    start = np.zeros(ncells + 1, np.int64)
-    for i in range(n):
-        start[cell_of[i] + 1] += 1
-    for c in range(ncells):
+        k = _cell(pts[i, 2], origin[2], inv_cell)
+        t = per_layer[k]
+        by_layer[t] = i
+        col_by_layer[t] = col[i]
+        per_layer[k] = t + 1
+    start = np.zeros(ncols + 1, np.int64)
+    for t in range(n):
+        start[col_by_layer[t] + 1] += 1
+    for c in range(ncols):
         start[c + 1] += start[c]
     fill = start[:-1].copy()
-    sx = np.empty(n, np.float64)
-    sy = np.empty(n, np.float64)
-    sz = np.empty(n, np.float64)
-    sgroup = np.empty(n, np.int64)
-    for i in range(n):
-        c = cell_of[i]
-        k = fill[c]
-        sx[k] = xyz[i, 0]
-        sy[k] = xyz[i, 1]
-        sz[k] = xyz[i, 2]
-        sgroup[k] = groups[i]
-        fill[c] = k + 1
-    return table_keys, table_cells, 64 - bits, start, sx, sy, sz, sgroup
+    perm = np.empty(n, np.int64)
+    for t in range(n):
+        c = col_by_layer[t]
+        perm[fill[c]] = by_layer[t]
+        fill[c] += 1
+    px = np.empty(n, np.float32)
+    py = np.empty(n, np.float32)
+    pz = np.empty(n, np.float32)
+    pl = np.empty(n, np.int32)
+    for k in range(n):
+        i = perm[k]
+        x = pts[i, 0]
+        y = pts[i, 1]
+        z = pts[i, 2]
+        ix = _cell(x, origin[0], inv_cell)
+        iy = _cell(y, origin[1], inv_cell)
+        px[k] = x - (origin[0] + ix * a)
+        py[k] = y - (origin[1] + (iy - iy % _Y_BLOCK) * a)
+        pz[k] = z - origin[2]
+        pl[k] = _cell(z, origin[2], inv_cell)
+    return start, perm, px, py, pz, pl
 
 
 @njit(cache=True)
 def _query_order(queries, origin, inv_cell):
-    """Queries sorted by cell, so consecutive queries share their neighbour lookups."""
+    """Queries sorted by cell, so consecutive queries share their column look-ups."""
     n = queries.shape[0]
     keys = np.empty(n, np.int64)
     for i in range(n):
-        keys[i] = (np.int64(np.floor((queries[i, 0] - origin[0]) * inv_cell)) * 4194304
-                   + np.int64(np.floor((queries[i, 1] - origin[1]) * inv_cell))) * 4194304 \
-            + np.int64(np.floor((queries[i, 2] - origin[2]) * inv_cell))
+        keys[i] = (_cell(queries[i, 0], origin[0], inv_cell) * 2097152
+                   + _cell(queries[i, 1], origin[1], inv_cell)) * 2097152 \
+            + _cell(queries[i, 2], origin[2], inv_cell)
     return np.argsort(keys, kind="mergesort")
 
 
 @njit(cache=True)
-def _masked_counts(start, sgroup, group_mask):
-    """(points of the masked groups in each cell (ncells,), a 0/1 weight a point (N,))."""
-    ncells = start.shape[0] - 1
-    out = np.zeros(ncells, np.int64)
-    weight = np.zeros(sgroup.shape[0], np.uint8)
-    for c in range(ncells):
-        k = 0
-        for j in range(start[c], start[c + 1]):
-            if group_mask[sgroup[j]]:
-                weight[j] = 1
-                k += 1
-        out[c] = k
-    return out, weight
+def _first_at_least(layer, lo, hi, v):
+    while lo < hi:
+        m = (lo + hi) >> 1
+        if layer[m] < v:
+            lo = m + 1
+        else:
+            hi = m
+    return lo
 
 
 @njit(cache=True)
-def _count_kernel(queries, order, origin, inv_cell, table_keys, table_cells, shift, start, cell_counts,
-                  sx, sy, sz, weight, r2, out):
-    lim = np.int64(1) << 21
+def _float32_band(r2, a, nz):
+    """float32 thresholds (lo, hi) around r^2: a float32 squared distance <= lo is
+    within r for certain, one > hi beyond r for certain; in between, float64 decides.
+
+    x and y are stored relative to a corner at most ``_Y_BLOCK + 4`` cells away
+    (|v| < (_Y_BLOCK + 4) a + r), z to the grid origin (|v| < (nz + 4) a + r); each
+    float32 coordinate and difference is off by at most u |v| (u = 2^-24), which bounds
+    the error of the squared distance."""
+    u = 2.0 ** -24
+    r = np.sqrt(r2)
+    exy = 3 * u * ((_Y_BLOCK + 4) * a + r)
+    ez = 3 * u * ((nz + 4) * a + r)
+    tol = (2 * (2 * (r + exy) * exy + exy * exy) + 2 * (r + ez) * ez + ez * ez
+           + 6 * u * (r2 + 1e-3) + 1e-15)
+    lo = np.float32(r2 - tol)
+    while np.float64(lo) > r2 - tol:
+        lo = np.nextafter(lo, np.float32(0))
+    hi = np.float32(r2 + tol)
+    while np.float64(hi) < r2 + tol:
+        hi = np.nextafter(hi, np.float32(np.inf))
+    return lo, hi
+
+
+#: the longest range :func:`_range_count` takes: both counts share one int32
+_RANGE_MAX = 32767
+
+
+@njit(cache=True)
+def _range_count(px, py, pz, x, y, z, r2_lo, r2_hi):
+    # a plain loop from 0 over slices and one int32 counter holding both counts (low
+    # and high 16 bits): this form LLVM vectorises (an offset start, int64 counters or
+    # two counters are two to four times slower)
+    c = np.int32(0)
+    for j in range(px.shape[0]):
+        dx = px[j] - x
+        dy = py[j] - y
+        dz = pz[j] - z
+        s = dx * dx + dy * dy + dz * dz
+        c += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
+    return c & 0xFFFF, c >> 16
+
+
+@njit(cache=True)
+def _run_count(px, py, pz, pts, perm, lo, hi, x32, y32, z32, qx, qy, qz, r2, r2_lo, r2_hi):
+    cnt = np.int64(0)
+    unsure = False
+    for a in range(lo, hi, _RANGE_MAX):
+        b = min(a + _RANGE_MAX, hi)
+        c_lo, c_hi = _range_count(px[a:b], py[a:b], pz[a:b], x32, y32, z32, r2_lo, r2_hi)
+        cnt += c_lo
+        unsure |= c_hi != c_lo
+    if not unsure:
+        return cnt
+    # a point within float32 rounding of r: decide in float64, in scipy's order (point
+    # minus query, summed x, y, z)
+    for j in range(lo, hi):
+        dx = px[j] - x32
+        dy = py[j] - y32
+        dz = pz[j] - z32
+        s = dx * dx + dy * dy + dz * dz
+        if s > r2_lo and s <= r2_hi:
+            p = perm[j]
+            d = pts[p, 0] - qx
+            t = d * d
+            d = pts[p, 1] - qy
+            t += d * d
+            d = pts[p, 2] - qz
+            t += d * d
+            cnt += t <= r2
+    return cnt
+
+
+@njit(cache=True)
+def _column(ix, iy, nx, ny, col_keys):
+    if ix < 0 or ix >= nx or iy < 0 or iy >= ny:
+        return -1
+    key = ix * ny + iy
+    if col_keys.shape[0] == 0:
+        return key
+    c = np.searchsorted(col_keys, key)
+    if c < col_keys.shape[0] and col_keys[c] == key:
+        return c
+    return -1
+
+
+@njit(cache=True)
+def _count_kernel(queries, order, origin, inv_cell, nx, ny, nz, col_keys, start, perm, pts,
+                  px, py, pz, pl, r2, out):
     a = 1.0 / inv_cell
-    # cells are widened by this much when deciding "wholly outside" / "wholly inside",
-    # far above the rounding of a point's cell assignment, so both decisions are safe
-    eps = 1e-7
-    span = 2  # a cell is half the radius: neighbours within two cells
-    width = 2 * span + 1
-    nb = np.full(width * width * width, -1, np.int64)
+    r2_lo, r2_hi = _float32_band(r2, a, nz)
+    # a column is half the radius wide: neighbours lie within two columns and two layers
+    los = np.zeros(25, np.int64)
+    his = np.zeros(25, np.int64)
     prev_x = np.int64(-1 << 40)
     prev_y = prev_x
     prev_z = prev_x
@@ -340,62 +402,85 @@ def _count_kernel(queries, order, origin, inv_cell, table_keys, table_cells, shi
         fy = np.floor((qy - origin[1]) * inv_cell)
         fz = np.floor((qz - origin[2]) * inv_cell)
         # far outside the grid (also keeps the float -> int conversion defined)
-        if not (-4.0 <= fx <= lim + 3.0 and -4.0 <= fy <= lim + 3.0 and -4.0 <= fz <= lim + 3.0):
+        if not (-3.0 <= fx <= nx + 2.0 and -3.0 <= fy <= ny + 2.0 and -3.0 <= fz <= nz + 2.0):
             out[i] = 0
             continue
         cx = np.int64(fx)
         cy = np.int64(fy)
         cz = np.int64(fz)
         if cx != prev_x or cy != prev_y or cz != prev_z:
+            # the points of each of the 5 x 5 columns in layers cz - 2 .. cz + 2
             k = 0
-            for ix in range(cx - span, cx + span + 1):
-                for iy in range(cy - span, cy + span + 1):
-                    for iz in range(cz - span, cz + span + 1):
-                        if ix < 0 or ix >= lim or iy < 0 or iy >= lim or iz < 0 or iz >= lim:
-                            nb[k] = -1
-                        else:
-                            nb[k] = _lookup(table_keys, table_cells, shift, _pack(ix, iy, iz))
-                        k += 1
+            for ix in range(cx - 2, cx + 3):
+                for iy in range(cy - 2, cy + 3):
+                    c = _column(ix, iy, nx, ny, col_keys)
+                    if c < 0 or start[c] == start[c + 1]:
+                        los[k] = 0
+                        his[k] = 0
+                    else:
+                        lo = _first_at_least(pl, start[c], start[c + 1], cz - 2)
+                        los[k] = lo
+                        his[k] = _first_at_least(pl, lo, start[c + 1], cz + 3)
+                    k += 1
             prev_x = cx
             prev_y = cy
             prev_z = cz
-        cnt = 0
+        z32 = np.float32(qz - origin[2])
+        cnt = np.int64(0)
         k = -1
-        for ix in range(cx - span, cx + span + 1):
-            lx = origin[0] + ix * a - eps
-            hx = lx + a + 2 * eps
-            dminx = max(lx - qx, 0.0, qx - hx)
-            dmaxx = max(qx - lx, hx - qx)
-            for iy in range(cy - span, cy + span + 1):
-                ly = origin[1] + iy * a - eps
-                hy = ly + a + 2 * eps
-                dminy = max(ly - qy, 0.0, qy - hy)
-                dmaxy = max(qy - ly, hy - qy)
-                for iz in range(cz - span, cz + span + 1):
+        for ix in range(cx - 2, cx + 3):
+            x0 = origin[0] + ix * a
+            x32 = np.float32(qx - x0)
+            # the column's x extent, widened far above the rounding of a point's cell
+            dminx = max(x0 - 1e-7 - qx, 0.0, qx - (x0 + a + 1e-7))
+            # columns of a row that pass the x-y test and lie back to back in memory (no
+            # points of other layers between them: the common case on the ground) are
+            # one run, so the vectorised loop sees long runs
+            run_lo = 0
+            run_hi = 0
+            run_block = np.int64(-1)
+            for iy in range(cy - 2, cy + 4):
+                lo = 0
+                hi = 0
+                block = np.int64(-2)
+                if iy < cy + 3:
                     k += 1
-                    c = nb[k]
-                    if c < 0:
+                    lo = los[k]
+                    hi = his[k]
+                    if lo < hi:
+                        y0 = origin[1] + iy * a
+                        dminy = max(y0 - 1e-7 - qy, 0.0, qy - (y0 + a + 1e-7))
+                        if dminx * dminx + dminy * dminy > r2:
+                            hi = lo
+                        block = iy - iy % _Y_BLOCK
+                    if lo >= hi:
                         continue
-                    lz = origin[2] + iz * a - eps
-                    hz = lz + a + 2 * eps
-                    dminz = max(lz - qz, 0.0, qz - hz)
-                    if dminx * dminx + dminy * dminy + dminz * dminz > r2:
+                    if block == run_block and lo == run_hi:
+                        run_hi = hi
                         continue
-                    dmaxz = max(qz - lz, hz - qz)
-                    if dmaxx * dmaxx + dmaxy * dmaxy + dmaxz * dmaxz < r2:
-                        cnt += cell_counts[c]  # the whole cell is within r
-                        continue
-                    # branch-free, so LLVM can vectorise it; weight 0 = not in the traversal
-                    for j in range(start[c], start[c + 1]):
-                        # scipy's order: point minus query, summed x, y, z
-                        d = sx[j] - qx
-                        s = d * d
-                        d = sy[j] - qy
-                        s += d * d
-                        d = sz[j] - qz
-                        s += d * d
-                        cnt += weight[j] * (s <= r2)
+                if run_lo < run_hi:
+                    y32 = np.float32(qy - (origin[1] + run_block * a))
+                    cnt += _run_count(px, py, pz, pts, perm, run_lo, run_hi, x32, y32, z32,
+                                      qx, qy, qz, r2, r2_lo, r2_hi)
+                run_lo = lo
+                run_hi = hi
+                run_block = block
         out[i] = cnt
+
+
+@njit(cache=True)
+def _masked_x(px, groups, mask):
+    out = np.empty_like(px)
+    for k in range(px.shape[0]):
+        out[k] = px[k] if mask[groups[k]] else np.inf
+    return out
+
+
+def query_order(queries: np.ndarray, radius: float) -> np.ndarray:
+    """The order :meth:`RadiusIndex.count` visits ``queries`` in (by cell); every index
+    of the same radius shares the cell lattice, so one order serves them all."""
+    q = np.ascontiguousarray(np.asarray(queries, np.float64).reshape(-1, 3))
+    return _query_order(q, np.zeros(3), 2.0 / (float(radius) * _CELL_MARGIN))
 
 
 @njit(cache=True)
@@ -423,26 +508,29 @@ def _group_ids(sizes):
 
 
 class RadiusIndex:
-    """Hashed uniform voxel grid for exact fixed-radius neighbour counts.
+    """Column grid for exact fixed-radius neighbour counts.
 
     Parameters
     ----------
     points : ndarray of shape (N, 3), metres
         Any common frame (world, for reuse across origin frames).
     radius : float
-        The query radius r (metres); the cell is r / 2 a hair enlarged.
+        The query radius r (metres); columns and layers are r / 2 a hair enlarged.
     groups : ndarray of shape (N,) of int, optional
         A tag per point (the scan it came from); :meth:`count` can restrict to a
         subset of tags. Default: all 0.
 
     Notes
     -----
-    Building is O(N). A query looks at the 5 x 5 x 5 half-radius cells around it
-    (queries are visited in cell order, so neighbours share the hash lookups): a cell
-    wholly beyond r is skipped, a cell wholly within r adds its count at once (as a
-    k-d tree adds a whole node), and only the cells the sphere cuts are checked point
-    by point, exactly; so counts equal ``cKDTree(points).query_ball_point(q, r,
-    return_length=True)``.
+    Points are sorted by x-y column (r / 2 square), then by z layer, so the points of
+    one column within any run of layers are contiguous. A query visits the 5 x 5
+    columns around it (queries go in cell order, so neighbours share the look-ups),
+    skips those whose x-y square is beyond r, and checks the layers within two of its
+    own in one vectorised float32 pass. Float32 can only be wrong within a bounded
+    band around r (x and y are stored relative to their column, so that band is
+    ~1e-7 m^2 wide); a point in the band is decided again in float64 in scipy's order.
+    Counts therefore equal ``cKDTree(points).query_ball_point(q, r,
+    return_length=True)``. Building is two counting sorts, O(N).
     """
 
     def __init__(self, points: np.ndarray, radius: float, groups: np.ndarray | None = None):
@@ -455,22 +543,32 @@ class RadiusIndex:
         if groups.shape != (self.n,):
             raise ValueError(f"groups must have shape ({self.n},), got {groups.shape}")
         self.n_groups = int(groups.max()) + 1 if self.n else 1
-        # half-radius cells: dense neighbourhoods are mostly whole cells, counted at once
         self._inv_cell = 2.0 / (self.radius * _CELL_MARGIN)
         if self.n:
             lo, hi = _bounds(pts)
             span = (hi - lo) * self._inv_cell
-            if np.any(span > _AXIS_CELLS - 3):
+            if np.any(span > _AXIS_CELLS - 6):
                 raise ValueError(f"cloud spans {np.max(span):.0f} cells an axis; the grid "
-                                 f"holds {_AXIS_CELLS - 3} (radius {self.radius} m)")
-            # two empty cells of margin below, so every neighbour cell of a point is >= 0
-            self._origin = lo - 2.0 / self._inv_cell
+                                 f"holds {_AXIS_CELLS - 6} (radius {self.radius} m)")
+            # on the world lattice of cells (so one query order serves every index of this
+            # radius), with two empty cells of margin below: neighbour cells are >= 0
+            self._origin = (np.floor(lo * self._inv_cell) - 2.0) / self._inv_cell
+            nx, ny, nz = (int(v) for v in np.floor((hi - self._origin) * self._inv_cell) + 3)
         else:
             self._origin = np.zeros(3)
-        (self._keys, self._cells, self._shift, self._start, self._sx, self._sy, self._sz,
-         self._sgroup) = _build_grid(pts, np.ascontiguousarray(groups), self._origin, self._inv_cell)
-        self._all_counts = (np.diff(self._start), np.ones(self.n, np.uint8))
-        self._mask_counts: dict = {}
+            nx = ny = nz = 1
+        self._shape = (nx, ny, nz)
+        if nx * ny <= _DENSE_COLUMNS:
+            self._col_keys = np.zeros(0, np.int64)
+        else:
+            ix = np.floor((pts[:, 0] - self._origin[0]) * self._inv_cell).astype(np.int64)
+            iy = np.floor((pts[:, 1] - self._origin[1]) * self._inv_cell).astype(np.int64)
+            self._col_keys = np.unique(ix * ny + iy)
+        self._points = pts
+        (self._start, self._perm, self._px, self._py, self._pz,
+         self._layer) = _build_columns(pts, self._origin, self._inv_cell, nx, ny, nz, self._col_keys)
+        self._groups = groups[self._perm] if self.n else groups
+        self._masked_x: dict = {}
 
     @classmethod
     def from_clouds(cls, clouds: list, radius: float) -> "RadiusIndex":
@@ -484,7 +582,24 @@ class RadiusIndex:
             at += len(c)
         return cls(pts, radius, _group_ids(sizes))
 
-    def count(self, queries: np.ndarray, group_mask: np.ndarray | None = None) -> np.ndarray:
+    def _x_for(self, group_mask) -> np.ndarray:
+        """The sorted float32 x with the points of unmasked groups moved to +inf, where
+        no distance can reach them: the kernel then needs no per-point mask."""
+        mask = np.zeros(max(self.n_groups, 1), np.bool_)
+        gm = np.asarray(group_mask, np.bool_).reshape(-1)
+        mask[:min(len(gm), len(mask))] = gm[:len(mask)]
+        if mask.all():
+            return self._px
+        key = mask.tobytes()
+        if key not in self._masked_x:
+            # a handful of masks per index (one per traversal of each origin frame)
+            if len(self._masked_x) >= 4:
+                self._masked_x.clear()
+            self._masked_x[key] = _masked_x(self._px, self._groups, mask)
+        return self._masked_x[key]
+
+    def count(self, queries: np.ndarray, group_mask: np.ndarray | None = None,
+              order: np.ndarray | None = None) -> np.ndarray:
         """Points within ``radius`` of each query (distance <= r counts).
 
         Parameters
@@ -492,6 +607,9 @@ class RadiusIndex:
         queries : ndarray of shape (M, 3), same frame as the points
         group_mask : ndarray of shape (n_groups,) of bool, optional
             Count only points whose group is True. Default: every point.
+        order : ndarray of shape (M,), optional
+            :func:`query_order` of ``queries`` for this radius, when several indexes
+            are queried with the same points (any permutation gives the same counts).
 
         Returns
         -------
@@ -501,22 +619,13 @@ class RadiusIndex:
         out = np.zeros(len(q), np.int64)
         if not len(q) or not self.n:
             return out
-        use_mask = group_mask is not None
-        if use_mask:
-            mask = np.zeros(max(self.n_groups, 1), np.bool_)
-            gm = np.asarray(group_mask, np.bool_).reshape(-1)
-            mask[:min(len(gm), len(mask))] = gm[:len(mask)]
-            key = mask.tobytes()
-            if key not in self._mask_counts:
-                # a handful of masks per index (one per traversal of each origin frame)
-                if len(self._mask_counts) >= 4:
-                    self._mask_counts.clear()
-                self._mask_counts[key] = _masked_counts(self._start, self._sgroup, mask)
-            cell_counts, weight = self._mask_counts[key]
-        else:
-            cell_counts, weight = self._all_counts
-        order = _query_order(q, self._origin, self._inv_cell)
-        _count_kernel(q, order, self._origin, self._inv_cell, self._keys, self._cells, self._shift,
-                      self._start, cell_counts, self._sx, self._sy, self._sz, weight,
+        px = self._px if group_mask is None else self._x_for(group_mask)
+        if order is None:
+            order = _query_order(q, self._origin, self._inv_cell)
+        elif len(order) != len(q):
+            raise ValueError(f"order has {len(order)} entries for {len(q)} queries")
+        nx, ny, nz = self._shape
+        _count_kernel(q, order, self._origin, self._inv_cell, nx, ny, nz, self._col_keys, self._start,
+                      self._perm, self._points, px, self._py, self._pz, self._layer,
                       self.radius * self.radius, out)
         return out

@@ -59,7 +59,7 @@ from modest_bench.errors import ContractError, DataError, check_param
 from modest_bench.executors import map_frames
 from modest_bench.io_utils import read_json_if_exists, save_npy, write_json
 
-from .aggregate import RadiusIndex, ScanCache, aggregate_traversal, load_scan, scan_to_world
+from .aggregate import RadiusIndex, ScanCache, aggregate_traversal, load_scan, query_order, scan_to_world
 
 __all__ = ["PP_SCORE_VERSION", "radius_counts_reference", "radius_counts", "pp_score_reference",
            "pp_score_from_counts", "compute_pp_scores", "load_pp_score", "read_manifest", "read_last_run"]
@@ -195,10 +195,11 @@ def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanC
     dict frame_id -> (N,) float32
     """
     cache = _SCAN_CACHE if cache is None else cache
-    queries, counts = {}, {}
+    queries, orders, counts = {}, {}, {}
     for fid, travs in chunk:
         xyz, pose = load_scan(data, fid)
         queries[fid] = scan_to_world(xyz, pose)
+        orders[fid] = query_order(queries[fid], radius)  # shared by the frame's T indexes
         counts[fid] = np.zeros((len(xyz), len(travs)), np.int64)
     # sequence -> the (frame, column, scans) that query it
     uses: dict = {}
@@ -216,7 +217,7 @@ def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanC
         for fid, col, frames in jobs:
             mask = np.zeros(len(scan_ids), bool)
             mask[[position[s] for s in frames]] = True
-            counts[fid][:, col] = index.count(queries[fid], None if mask.all() else mask)
+            counts[fid][:, col] = index.count(queries[fid], None if mask.all() else mask, orders[fid])
         del index
     return {fid: pp_score_from_counts(counts[fid]).astype(np.float32) for fid, _ in chunk}
 

@@ -23,7 +23,7 @@ from modest_bench.geometry import labels_to_lidar, lidar_to_labels, points_in_bo
 from modest_bench.io_utils import write_json, write_jsonl
 from modest_bench.kitti import Calib, write_calib, write_labels, write_pose, write_velodyne
 from modest_bench.reference import pp_score as pp
-from modest_bench.reference.aggregate import RadiusIndex, ScanCache, aggregate_traversal
+from modest_bench.reference.aggregate import RadiusIndex, ScanCache, aggregate_traversal, query_order
 
 ROAD_YAW = math.radians(30.0)
 ROAD_ORIGIN = np.array([1200.0, 640.0])
@@ -168,6 +168,20 @@ def _clouds_cases():
     g += [1500.0, -2300.0, 12.0]
     cases["world_coords_duplicates"] = (np.concatenate([g[:300], g[:50]]), [g, np.concatenate([g[::3], g[::3]])])
     cases["queries_outside"] = (rng.uniform(-1e6, 1e6, (50, 3)), [rng.uniform(-1, 1, (100, 3))] * 2)
+    # points a hair inside and outside r of queries in world coordinates: the float32
+    # pass cannot tell them apart, the float64 re-check must
+    qs = rng.uniform(-20, 20, (40, 3)) + [2417.3, -1830.9, 31.2]
+    dirs = rng.normal(size=(40, 60, 3))
+    dirs /= np.linalg.norm(dirs, axis=2, keepdims=True)
+    rel = np.array([-1e-5, -1e-7, -1e-9, -1e-12, 0.0, 1e-12, 1e-9, 1e-7, 1e-5])
+    shell = qs[:, None] + dirs * (0.3 * (1 + rng.choice(rel, (40, 60))))[..., None]
+    cases["hair_from_r"] = (qs, [shell.reshape(-1, 3), shell[:, ::2].reshape(-1, 3)])
+    # a pole: every point in one column, over 30 m of layers
+    pole = np.column_stack([rng.uniform(0, 0.1, 3000), rng.uniform(0, 0.1, 3000), rng.uniform(0, 30, 3000)])
+    cases["one_tall_column"] = (pole[::10] + rng.normal(0, 0.05, (300, 3)), [pole, pole[::7]])
+    # more points in reach than one packed int32 counter run holds (32767)
+    blob = rng.uniform(0, 0.1, (70000, 3))
+    cases["dense_blob"] = (rng.uniform(-0.1, 0.2, (100, 3)), [blob, blob[:30000]])
     return cases
 
 
@@ -179,6 +193,18 @@ def test_fast_counts_equal_ckdtree(name):
     np.testing.assert_array_equal(fast, ref, err_msg=name)
     np.testing.assert_allclose(pp.pp_score_from_counts(fast), pp.pp_score_reference(ref), atol=1e-6,
                                rtol=0, err_msg=name)
+
+
+def test_sparse_columns_when_the_box_is_huge():
+    # clusters kilometres apart: too many columns for a dense table, the occupied ones
+    # are looked up instead; counts must not change
+    rng = np.random.default_rng(5)
+    centres = np.array([[0.0, 0.0, 0.0], [3000.0, 0.0, 1.0], [0.0, 4000.0, -2.0], [3000.0, 4000.0, 0.0]])
+    pts = np.concatenate([c + rng.uniform(-1.5, 1.5, (1500, 3)) for c in centres])
+    q = np.concatenate([c + rng.uniform(-1.8, 1.8, (200, 3)) for c in centres])
+    index = RadiusIndex(pts, 0.3)
+    assert index._col_keys.size > 0  # the sparse path is the one under test
+    np.testing.assert_array_equal(index.count(q), pp.radius_counts_reference(q, [pts], 0.3)[:, 0])
 
 
 def test_points_exactly_at_r_count():
@@ -197,6 +223,9 @@ def test_group_mask_counts_only_those_scans():
         m = np.array(mask, bool)
         want = pp.radius_counts_reference(q, [pts[m[groups]]], 0.3)[:, 0]
         np.testing.assert_array_equal(index.count(q, m), want, err_msg=str(mask))
+        # the visiting order is only for speed: the shared order or any other gives the same
+        np.testing.assert_array_equal(index.count(q, m, query_order(q, 0.3)), want)
+        np.testing.assert_array_equal(index.count(q, m, rng.permutation(len(q))), want)
 
 
 def test_traversals_sharing_a_sequence_and_scans(world):
