@@ -226,7 +226,7 @@ def _build_columns(pts, origin, inv_cell, nx, ny, nz, col_keys):
     a = 1.0 / inv_cell
     dense = col_keys.shape[0] == 0
     ncols = nx * ny if dense else col_keys.shape[0]
-    col = np.empty(n, np.int64)
+    col = np.empty(n, np.int32)
     per_layer = np.zeros(nz + 1, np.int64)
     for i in range(n):
         key = _cell(pts[i, 0], origin[0], inv_cell) * ny + _cell(pts[i, 1], origin[1], inv_cell)
@@ -236,8 +236,8 @@ def _build_columns(pts, origin, inv_cell, nx, ny, nz, col_keys):
         per_layer[k + 1] += per_layer[k]
     # by layer: few output streams, so the scatter stays in cache; the column goes along
     # so that the next passes read it in order instead of at random
-    by_layer = np.empty(n, np.int64)
-    col_by_layer = np.empty(n, np.int64)
+    by_layer = np.empty(n, np.int32)
+    col_by_layer = np.empty(n, np.int32)
     for i in range(n):
         k = _cell(pts[i, 2], origin[2], inv_cell)
         t = per_layer[k]
@@ -250,7 +250,7 @@ def _build_columns(pts, origin, inv_cell, nx, ny, nz, col_keys):
     for c in range(ncols):
         start[c + 1] += start[c]
     fill = start[:-1].copy()
-    perm = np.empty(n, np.int64)
+    perm = np.empty(n, np.int32)
     for t in range(n):
         c = col_by_layer[t]
         perm[fill[c]] = by_layer[t]
@@ -324,11 +324,12 @@ def _float32_band(r2, a, nz):
 _RANGE_MAX = 32767
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract"})
 def _range_count(px, py, pz, x, y, z, r2_lo, r2_hi):
     # a plain loop from 0 over slices and one int32 counter holding both counts (low
     # and high 16 bits): this form LLVM vectorises (an offset start, int64 counters or
-    # two counters are two to four times slower)
+    # two counters are two to four times slower). Fused multiply-adds only round less,
+    # so the band of _float32_band still holds.
     c = np.int32(0)
     for j in range(px.shape[0]):
         dx = px[j] - x
@@ -341,6 +342,7 @@ def _range_count(px, py, pz, x, y, z, r2_lo, r2_hi):
 
 @njit(cache=True)
 def _run_count(px, py, pz, pts, perm, lo, hi, x32, y32, z32, qx, qy, qz, r2, r2_lo, r2_hi):
+    """Exact count of the points [lo, hi) within r of the query."""
     cnt = np.int64(0)
     unsure = False
     for a in range(lo, hi, _RANGE_MAX):
@@ -350,14 +352,18 @@ def _run_count(px, py, pz, pts, perm, lo, hi, x32, y32, z32, qx, qy, qz, r2, r2_
         unsure |= c_hi != c_lo
     if not unsure:
         return cnt
-    # a point within float32 rounding of r: decide in float64, in scipy's order (point
-    # minus query, summed x, y, z)
+    # a point within float32 rounding of r: count the run again on its own (the two
+    # loops need not round alike), deciding those points in float64 in scipy's order
+    # (point minus query, summed x, y, z)
+    cnt = 0
     for j in range(lo, hi):
         dx = px[j] - x32
         dy = py[j] - y32
         dz = pz[j] - z32
         s = dx * dx + dy * dy + dz * dz
-        if s > r2_lo and s <= r2_hi:
+        if s <= r2_lo:
+            cnt += 1
+        elif s <= r2_hi:
             p = perm[j]
             d = pts[p, 0] - qx
             t = d * d
@@ -469,11 +475,30 @@ def _count_kernel(queries, order, origin, inv_cell, nx, ny, nz, col_keys, start,
 
 
 @njit(cache=True)
-def _masked_x(px, groups, mask):
-    out = np.empty_like(px)
-    for k in range(px.shape[0]):
-        out[k] = px[k] if mask[groups[k]] else np.inf
-    return out
+def _positions_by_group(groups, n_groups):
+    """CSR of the positions of each group's points: (start (G + 1,), positions (N,))."""
+    start = np.zeros(n_groups + 1, np.int64)
+    for k in range(groups.shape[0]):
+        start[groups[k] + 1] += 1
+    for g in range(n_groups):
+        start[g + 1] += start[g]
+    fill = start[:-1].copy()
+    pos = np.empty(groups.shape[0], np.int64)
+    for k in range(groups.shape[0]):
+        g = groups[k]
+        pos[fill[g]] = k
+        fill[g] += 1
+    return start, pos
+
+
+@njit(cache=True)
+def _patch_x(work, px, group_pos, group_start, old_mask, new_mask):
+    for g in range(new_mask.shape[0]):
+        if old_mask[g] == new_mask[g]:
+            continue
+        for t in range(group_start[g], group_start[g + 1]):
+            k = group_pos[t]
+            work[k] = px[k] if new_mask[g] else np.inf
 
 
 def query_order(queries: np.ndarray, radius: float) -> np.ndarray:
@@ -539,6 +564,8 @@ class RadiusIndex:
         if not (np.isfinite(self.radius) and self.radius > 0):
             raise ValueError(f"radius must be a finite float > 0, got {radius!r}")
         self.n = len(pts)
+        if self.n >= 2**31 - 1:
+            raise ValueError(f"{self.n} points: an index holds fewer than 2**31")
         groups = np.zeros(self.n, np.int64) if groups is None else np.asarray(groups, np.int64)
         if groups.shape != (self.n,):
             raise ValueError(f"groups must have shape ({self.n},), got {groups.shape}")
@@ -568,7 +595,7 @@ class RadiusIndex:
         (self._start, self._perm, self._px, self._py, self._pz,
          self._layer) = _build_columns(pts, self._origin, self._inv_cell, nx, ny, nz, self._col_keys)
         self._groups = groups[self._perm] if self.n else groups
-        self._masked_x: dict = {}
+        self._work_x = None  # see _x_for
 
     @classmethod
     def from_clouds(cls, clouds: list, radius: float) -> "RadiusIndex":
@@ -584,19 +611,21 @@ class RadiusIndex:
 
     def _x_for(self, group_mask) -> np.ndarray:
         """The sorted float32 x with the points of unmasked groups moved to +inf, where
-        no distance can reach them: the kernel then needs no per-point mask."""
+        no distance can reach them: the kernel then needs no per-point mask. One working
+        copy is patched from the previous mask: consecutive origin frames differ by a
+        scan or two, so only those points are rewritten."""
         mask = np.zeros(max(self.n_groups, 1), np.bool_)
         gm = np.asarray(group_mask, np.bool_).reshape(-1)
         mask[:min(len(gm), len(mask))] = gm[:len(mask)]
         if mask.all():
             return self._px
-        key = mask.tobytes()
-        if key not in self._masked_x:
-            # a handful of masks per index (one per traversal of each origin frame)
-            if len(self._masked_x) >= 4:
-                self._masked_x.clear()
-            self._masked_x[key] = _masked_x(self._px, self._groups, mask)
-        return self._masked_x[key]
+        if self._work_x is None:
+            self._work_x = self._px.copy()
+            self._work_mask = np.ones_like(mask)
+            self._group_start, self._group_pos = _positions_by_group(self._groups, len(mask))
+        _patch_x(self._work_x, self._px, self._group_pos, self._group_start, self._work_mask, mask)
+        self._work_mask = mask
+        return self._work_x
 
     def count(self, queries: np.ndarray, group_mask: np.ndarray | None = None,
               order: np.ndarray | None = None) -> np.ndarray:

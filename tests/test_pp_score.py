@@ -219,7 +219,8 @@ def test_group_mask_counts_only_those_scans():
     groups = rng.integers(0, 5, len(pts))
     q = rng.uniform(-2, 2, (400, 3))
     index = RadiusIndex(pts, 0.3, groups)
-    for mask in ([1, 0, 1, 0, 0], [0, 0, 0, 0, 1], [1, 1, 1, 1, 1]):
+    # masks in a row patch one working copy: go back and forth between them
+    for mask in ([1, 0, 1, 0, 0], [0, 0, 0, 0, 1], [1, 1, 1, 1, 1], [0, 1, 1, 1, 1], [1, 0, 1, 0, 0], [0, 0, 0, 0, 1]):
         m = np.array(mask, bool)
         want = pp.radius_counts_reference(q, [pts[m[groups]]], 0.3)[:, 0]
         np.testing.assert_array_equal(index.count(q, m), want, err_msg=str(mask))
