@@ -11,9 +11,11 @@ single process each:
 * peer: for each origin frame, every traversal aggregated into the origin's LiDAR
   frame and one scipy cKDTree built per traversal, ``query_ball_point(...,
   return_length=True)`` (our ``fast=False`` reference path does exactly this);
-* ours: world-frame voxel grids shared by consecutive origin frames (``fast=True``).
+* ours: world-frame column grids shared by consecutive origin frames (``fast=True``),
+  once in one process (like for like with the peer's single loop), and once with
+  ``--workers`` processes (default: every core, as ``modest-bench pp-score`` runs).
 
-Prints timings, the ratio and the largest score difference (must be <= 1e-6).
+Prints timings, the ratios and the largest score difference (must be <= 1e-6).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from modest_bench.executors import default_workers
 from modest_bench.io_utils import write_json, write_jsonl
 from modest_bench.kitti import write_pose, write_velodyne
 from modest_bench.reference.aggregate import RadiusIndex
@@ -166,6 +169,7 @@ def main(argv=None) -> int:
     ap.add_argument("--traversals", type=int, default=5)
     ap.add_argument("--scans", type=int, default=36, help="scans a traversal")
     ap.add_argument("--keep", default=None, help="write the dataset here and keep it")
+    ap.add_argument("--workers", type=int, default=None, help="processes of the second run of ours (all cores)")
     args = ap.parse_args(argv)
     tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="pp_bench_"))
     try:
@@ -183,16 +187,23 @@ def main(argv=None) -> int:
         compute_pp_scores(tmp, workers=1, fast=True, overwrite=True, progress=False)
         ours = time.perf_counter() - t
         fast_scores = {f: load_pp_score(tmp, f) for f in ids}
+        workers = args.workers or default_workers()
+        t = time.perf_counter()
+        compute_pp_scores(tmp, workers=workers, fast=True, overwrite=True, progress=False)
+        ours_par = time.perf_counter() - t
+        diff_par = max(float(np.abs(load_pp_score(tmp, f) - fast_scores[f]).max()) for f in ids)
         t = time.perf_counter()
         compute_pp_scores(tmp, workers=1, fast=False, overwrite=True, progress=False)
         peer = time.perf_counter() - t
-        diff = max(float(np.abs(load_pp_score(tmp, f) - fast_scores[f]).max()) for f in ids)
+        diff = max(diff_par, max(float(np.abs(load_pp_score(tmp, f) - fast_scores[f]).max()) for f in ids))
         mean_tau = float(np.mean(np.concatenate(list(fast_scores.values()))))
         n = len(ids)
         print("| method | total s | s / frame | speed-up |")
         print("|---|---|---|---|")
         print(f"| peer: cKDTree per traversal per frame | {peer:.1f} | {peer / n:.2f} | 1.0x |")
-        print(f"| ours: shared world voxel grids (numba) | {ours:.1f} | {ours / n:.2f} | {peer / ours:.1f}x |")
+        print(f"| ours: shared world column grids (numba), 1 process | {ours:.1f} | {ours / n:.2f} | "
+              f"{peer / ours:.1f}x |")
+        print(f"| ours: the same, {workers} processes | {ours_par:.1f} | {ours_par / n:.2f} | {peer / ours_par:.1f}x |")
         print(f"\nmax |score difference| = {diff:.2e} (mean PP score {mean_tau:.3f}); "
               f"{'SAME SCORES' if diff <= 1e-6 else 'SCORES DIFFER'}")
         return 0 if diff <= 1e-6 else 1

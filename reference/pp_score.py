@@ -16,7 +16,7 @@ Two paths that agree (identical counts, scores to 1e-6):
   (:func:`~modest_bench.reference.aggregate.aggregate_traversal`), one
   ``scipy.spatial.cKDTree`` each, ``query_ball_point(return_length=True)``, and the
   entropy in NumPy;
-* fast: world-frame voxel grids (:class:`~modest_bench.reference.aggregate.RadiusIndex`),
+* fast: world-frame column grids (:class:`~modest_bench.reference.aggregate.RadiusIndex`),
   one per traversal sequence over every scan a run of ``chunk`` consecutive origin
   frames needs, built once for the run; a numba entropy.
 
@@ -56,7 +56,7 @@ from numba import njit
 
 from modest_bench.dataset import Dataset, Traversal
 from modest_bench.errors import ContractError, DataError, check_param
-from modest_bench.executors import map_frames
+from modest_bench.executors import default_workers, map_frames
 from modest_bench.io_utils import read_json_if_exists, save_npy, write_json
 
 from .aggregate import RadiusIndex, ScanCache, aggregate_traversal, load_scan, query_order, scan_to_world
@@ -105,7 +105,7 @@ def radius_counts_reference(queries, clouds, radius: float = 0.3) -> np.ndarray:
 
 
 def radius_counts(queries, clouds, radius: float = 0.3) -> np.ndarray:
-    """N_t(q) with the voxel-grid fast path; same contract as :func:`radius_counts_reference`."""
+    """N_t(q) with the column-grid fast path; same contract as :func:`radius_counts_reference`."""
     q = np.asarray(queries, np.float64).reshape(-1, 3)
     out = np.zeros((len(q), len(clouds)), np.int64)
     for t, cloud in enumerate(clouds):
@@ -316,7 +316,7 @@ def compute_pp_scores(data, split: str = "train", radius: float = 0.3, workers: 
     overwrite : bool
         Recompute every frame even when the cache matches.
     fast : bool
-        The voxel-grid path (default) or the cKDTree reference; the two agree.
+        The column-grid path (default) or the cKDTree reference; the two agree.
     chunk : int
         Consecutive origin frames of a sequence that share one index per traversal
         sequence (fast path).
@@ -376,6 +376,11 @@ def compute_pp_scores(data, split: str = "train", radius: float = 0.3, workers: 
 
     todo.sort(key=order_key)
     size = chunk if fast else 1
+    # fewer frames than workers x chunk: smaller runs, so that every worker has one
+    # (each run builds its own indexes, so runs are not made smaller than needed)
+    n_workers = default_workers() if workers is None else max(int(workers), 1)
+    if executor == "local" and len(todo) < n_workers * size:
+        size = max(1, math.ceil(len(todo) / n_workers))
     chunks, current, current_seq = [], [], None
     for item in todo:
         seq = frames.get(item[0], {}).get("sequence")
