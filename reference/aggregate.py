@@ -214,14 +214,16 @@ def _cell(v, lo, inv_cell):
 
 
 @njit(cache=True)
-def _build_columns(pts, origin, inv_cell, nx, ny, nz, col_keys):
+def _build_columns(pts, groups, n_groups, origin, inv_cell, nx, ny, nz, col_keys):
     """Sort points by (column, layer): a counting sort by layer, then a stable one by
     column. ``col_keys`` empty: columns are dense ``ix * ny + iy``; otherwise the sorted
     keys of the occupied columns, and a column is its position among them.
 
-    Returns (start (ncols + 1,), perm (N,), px, py, pz float32, layer (N,) int32):
-    x relative to the point's column corner, y to the corner of its block of
-    ``_Y_BLOCK`` columns (so float32 keeps ~1e-7 m), z to the grid's origin."""
+    Returns (start (ncols + 1,), perm (N,), px, py, pz float32, layer (N,) int32,
+    group (N,) int32, group_start (G + 1,), group_pos (N,)): x relative to the point's
+    column corner, y to the corner of its block of ``_Y_BLOCK`` columns (so float32
+    keeps ~1e-7 m), z to the grid's origin; the group of each sorted point, and the
+    sorted positions of each group's points (CSR), for masks."""
     n = pts.shape[0]
     a = 1.0 / inv_cell
     dense = col_keys.shape[0] == 0
@@ -259,8 +261,20 @@ def _build_columns(pts, origin, inv_cell, nx, ny, nz, col_keys):
     py = np.empty(n, np.float32)
     pz = np.empty(n, np.float32)
     pl = np.empty(n, np.int32)
+    sg = np.empty(n, np.int32)
+    group_start = np.zeros(n_groups + 1, np.int64)
+    for i in range(n):
+        group_start[groups[i] + 1] += 1
+    for g in range(n_groups):
+        group_start[g + 1] += group_start[g]
+    group_fill = group_start[:-1].copy()
+    group_pos = np.empty(n, np.int32)
     for k in range(n):
         i = perm[k]
+        g = groups[i]
+        sg[k] = g
+        group_pos[group_fill[g]] = k
+        group_fill[g] += 1
         x = pts[i, 0]
         y = pts[i, 1]
         z = pts[i, 2]
@@ -270,7 +284,7 @@ def _build_columns(pts, origin, inv_cell, nx, ny, nz, col_keys):
         py[k] = y - (origin[1] + (iy - iy % _Y_BLOCK) * a)
         pz[k] = z - origin[2]
         pl[k] = _cell(z, origin[2], inv_cell)
-    return start, perm, px, py, pz, pl
+    return start, perm, px, py, pz, pl, sg, group_start, group_pos
 
 
 @njit(cache=True)
@@ -475,23 +489,6 @@ def _count_kernel(queries, order, origin, inv_cell, nx, ny, nz, col_keys, start,
 
 
 @njit(cache=True)
-def _positions_by_group(groups, n_groups):
-    """CSR of the positions of each group's points: (start (G + 1,), positions (N,))."""
-    start = np.zeros(n_groups + 1, np.int64)
-    for k in range(groups.shape[0]):
-        start[groups[k] + 1] += 1
-    for g in range(n_groups):
-        start[g + 1] += start[g]
-    fill = start[:-1].copy()
-    pos = np.empty(groups.shape[0], np.int64)
-    for k in range(groups.shape[0]):
-        g = groups[k]
-        pos[fill[g]] = k
-        fill[g] += 1
-    return start, pos
-
-
-@njit(cache=True)
 def _patch_x(work, px, group_pos, group_start, old_mask, new_mask):
     for g in range(new_mask.shape[0]):
         if old_mask[g] == new_mask[g]:
@@ -524,7 +521,7 @@ def _bounds(pts):
 
 @njit(cache=True)
 def _group_ids(sizes):
-    out = np.empty(sizes.sum(), np.int64)
+    out = np.empty(sizes.sum(), np.int32)
     at = 0
     for g in range(sizes.shape[0]):
         out[at:at + sizes[g]] = g
@@ -566,10 +563,13 @@ class RadiusIndex:
         self.n = len(pts)
         if self.n >= 2**31 - 1:
             raise ValueError(f"{self.n} points: an index holds fewer than 2**31")
-        groups = np.zeros(self.n, np.int64) if groups is None else np.asarray(groups, np.int64)
+        groups = np.zeros(self.n, np.int32) if groups is None else np.asarray(groups)
         if groups.shape != (self.n,):
             raise ValueError(f"groups must have shape ({self.n},), got {groups.shape}")
+        if self.n and (groups.min() < 0 or groups.max() >= 2**31 - 1):
+            raise ValueError("groups must be ints in [0, 2**31 - 1)")
         self.n_groups = int(groups.max()) + 1 if self.n else 1
+        groups = np.ascontiguousarray(groups, np.int32)
         self._inv_cell = 2.0 / (self.radius * _CELL_MARGIN)
         if self.n:
             lo, hi = _bounds(pts)
@@ -592,9 +592,9 @@ class RadiusIndex:
             iy = np.floor((pts[:, 1] - self._origin[1]) * self._inv_cell).astype(np.int64)
             self._col_keys = np.unique(ix * ny + iy)
         self._points = pts
-        (self._start, self._perm, self._px, self._py, self._pz,
-         self._layer) = _build_columns(pts, self._origin, self._inv_cell, nx, ny, nz, self._col_keys)
-        self._groups = groups[self._perm] if self.n else groups
+        (self._start, self._perm, self._px, self._py, self._pz, self._layer, self._groups,
+         self._group_start, self._group_pos) = _build_columns(pts, groups, self.n_groups, self._origin,
+                                                              self._inv_cell, nx, ny, nz, self._col_keys)
         self._work_x = None  # see _x_for
 
     @classmethod
@@ -622,7 +622,6 @@ class RadiusIndex:
         if self._work_x is None:
             self._work_x = self._px.copy()
             self._work_mask = np.ones_like(mask)
-            self._group_start, self._group_pos = _positions_by_group(self._groups, len(mask))
         _patch_x(self._work_x, self._px, self._group_pos, self._group_start, self._work_mask, mask)
         self._work_mask = mask
         return self._work_x
