@@ -229,34 +229,55 @@ def _build_columns(pts, groups, n_groups, origin, inv_cell, nx, ny, nz, col_keys
     dense = col_keys.shape[0] == 0
     ncols = nx * ny if dense else col_keys.shape[0]
     col = np.empty(n, np.int32)
-    per_layer = np.zeros(nz + 1, np.int64)
+    lay = np.empty(n, np.int32)
+    start = np.zeros(ncols + 1, np.int64)
     for i in range(n):
         key = _cell(pts[i, 0], origin[0], inv_cell) * ny + _cell(pts[i, 1], origin[1], inv_cell)
-        col[i] = key if dense else np.searchsorted(col_keys, key)
-        per_layer[_cell(pts[i, 2], origin[2], inv_cell) + 1] += 1
-    for k in range(nz):
-        per_layer[k + 1] += per_layer[k]
-    # by layer: few output streams, so the scatter stays in cache; the column goes along
-    # so that the next passes read it in order instead of at random
-    by_layer = np.empty(n, np.int32)
-    col_by_layer = np.empty(n, np.int32)
-    for i in range(n):
-        k = _cell(pts[i, 2], origin[2], inv_cell)
-        t = per_layer[k]
-        by_layer[t] = i
-        col_by_layer[t] = col[i]
-        per_layer[k] = t + 1
-    start = np.zeros(ncols + 1, np.int64)
-    for t in range(n):
-        start[col_by_layer[t] + 1] += 1
+        c = key if dense else np.searchsorted(col_keys, key)
+        col[i] = c
+        lay[i] = _cell(pts[i, 2], origin[2], inv_cell)
+        start[c + 1] += 1
     for c in range(ncols):
         start[c + 1] += start[c]
+    # stable counting sort by column, then within each column (a few dozen points, in
+    # cache) a stable counting sort by layer: (column, layer, input order)
     fill = start[:-1].copy()
-    perm = np.empty(n, np.int32)
-    for t in range(n):
-        c = col_by_layer[t]
-        perm[fill[c]] = by_layer[t]
+    by_col = np.empty(n, np.int32)
+    for i in range(n):
+        c = col[i]
+        by_col[fill[c]] = i
         fill[c] += 1
+    perm = np.empty(n, np.int32)
+    hist = np.zeros(nz + 1, np.int64)
+    for c in range(ncols):
+        s0 = start[c]
+        s1 = start[c + 1]
+        if s1 - s0 < 2:
+            if s1 > s0:
+                perm[s0] = by_col[s0]
+            continue
+        lmin = lay[by_col[s0]]
+        lmax = lmin
+        for t in range(s0, s1):
+            v = lay[by_col[t]]
+            lmin = min(lmin, v)
+            lmax = max(lmax, v)
+        if lmin == lmax:
+            for t in range(s0, s1):
+                perm[t] = by_col[t]
+            continue
+        for v in range(lmax - lmin + 2):
+            hist[v] = 0
+        for t in range(s0, s1):
+            hist[lay[by_col[t]] - lmin + 1] += 1
+        hist[0] = s0
+        for v in range(1, lmax - lmin + 2):
+            hist[v] += hist[v - 1]
+        for t in range(s0, s1):
+            i = by_col[t]
+            v = lay[i] - lmin
+            perm[hist[v]] = i
+            hist[v] += 1
     px = np.empty(n, np.float32)
     py = np.empty(n, np.float32)
     pz = np.empty(n, np.float32)
