@@ -214,6 +214,17 @@ def _cell(v, lo, inv_cell):
 
 
 @njit(cache=True)
+def _bin_starts(keys, n_bins):
+    """CSR offsets (n_bins + 1,) of a counting sort of ``keys`` (ints in [0, n_bins))."""
+    start = np.zeros(n_bins + 1, np.int64)
+    for i in range(keys.shape[0]):
+        start[keys[i] + 1] += 1
+    for b in range(n_bins):
+        start[b + 1] += start[b]
+    return start
+
+
+@njit(cache=True)
 def _build_columns(pts, groups, n_groups, origin, inv_cell, nx, ny, nz, col_keys):
     """Sort points by (column, layer): a counting sort by layer, then a stable one by
     column. ``col_keys`` empty: columns are dense ``ix * ny + iy``; otherwise the sorted
@@ -230,15 +241,11 @@ def _build_columns(pts, groups, n_groups, origin, inv_cell, nx, ny, nz, col_keys
     ncols = nx * ny if dense else col_keys.shape[0]
     col = np.empty(n, np.int32)
     lay = np.empty(n, np.int32)
-    start = np.zeros(ncols + 1, np.int64)
     for i in range(n):
         key = _cell(pts[i, 0], origin[0], inv_cell) * ny + _cell(pts[i, 1], origin[1], inv_cell)
-        c = key if dense else np.searchsorted(col_keys, key)
-        col[i] = c
+        col[i] = key if dense else np.searchsorted(col_keys, key)
         lay[i] = _cell(pts[i, 2], origin[2], inv_cell)
-        start[c + 1] += 1
-    for c in range(ncols):
-        start[c + 1] += start[c]
+    start = _bin_starts(col, ncols)
     # stable counting sort by column, then within each column (a few dozen points, in
     # cache) a stable counting sort by layer: (column, layer, input order)
     fill = start[:-1].copy()
@@ -283,11 +290,7 @@ def _build_columns(pts, groups, n_groups, origin, inv_cell, nx, ny, nz, col_keys
     pz = np.empty(n, np.float32)
     pl = np.empty(n, np.int32)
     sg = np.empty(n, np.int32)
-    group_start = np.zeros(n_groups + 1, np.int64)
-    for i in range(n):
-        group_start[groups[i] + 1] += 1
-    for g in range(n_groups):
-        group_start[g + 1] += group_start[g]
+    group_start = _bin_starts(groups, n_groups)
     group_fill = group_start[:-1].copy()
     group_pos = np.empty(n, np.int32)
     for k in range(n):
