@@ -42,7 +42,8 @@ def baseline_seeds(points, tau, calib, image_size, params):
     from sklearn.cluster import DBSCAN
     from sklearn.neighbors import kneighbors_graph, radius_neighbors_graph
 
-    from modest_bench.reference import box_fit, cluster, filters, ground
+    from modest_bench.reference import filters, ground
+    from modest_bench.reference.seeds import boxes_from_clusters
 
     p = params
     pts = np.asarray(points, np.float64)[:, :3]
@@ -65,21 +66,8 @@ def baseline_seeds(points, tau, calib, image_size, params):
         w = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2])
     g = sp.csr_matrix((w, g.indices, g.indptr), shape=g.shape)
     labels = DBSCAN(eps=p.eps, min_samples=p.min_samples, metric="precomputed").fit(g).labels_
-    members = cluster.cluster_members(labels)
-    if p.pp_filter:
-        keep = cluster.pp_cluster_filter(labels, obj_tau, p.pp_percentile, p.pp_gamma)
-        members = [m for m, k in zip(members, keep) if k]
-    n_pts = np.array([len(m) for m in members], np.int64)
-    low, high = filters.cluster_heights(obj_h, members) if members else (np.zeros(0), np.zeros(0))
-    pre = (n_pts >= p.min_points) & (high > p.min_max_height) & (low < p.max_min_height)
-    members = [m for m, k in zip(members, pre) if k]
-    n_pts, low, high = n_pts[pre], low[pre], high[pre]
-    boxes = box_fit.fit_boxes(obj, members, plane, d0=p.d0, step_deg=p.angle_step_deg,
-                              edge_choice=p.edge_choice, fast=False)
-    sane = filters.common_sense_mask(n_pts, boxes, low, high, p.min_points, (p.min_volume, p.max_volume),
-                                     p.min_max_height, p.max_min_height)
-    boxes, n_pts = boxes[sane], n_pts[sane]
-    boxes, n_pts = boxes[filters.seed_nms(boxes, n_pts, p.nms_iou)], None
+    # from here on the same steps as ours, with the Python-loop box fitting
+    boxes, _ = boxes_from_clusters(obj, obj_h, obj_tau, labels, plane, p, fast=False)
     if p.fov and len(boxes):
         boxes = boxes[filters.fov_mask(boxes, calib, image_size)]
     return boxes

@@ -147,6 +147,40 @@ def _checked(d: dict) -> dict:
     return dict(d)
 
 
+def boxes_from_clusters(obj, obj_h, obj_tau, labels, plane, p: SeedParams, fast: bool = True,
+                        info: dict | None = None):
+    """From DBSCAN labels of the above-ground points to ranked seed boxes: PP cluster
+    filter, common-sense rules, L-shape fitting, NMS by cluster size (no FOV filter).
+
+    Returns (boxes (K, 7), points per box (K,)); ``info`` gets the counts after each step.
+    """
+    info = {} if info is None else info
+    members = cluster.cluster_members(labels)
+    info["n_clusters"] = len(members)
+    if p.pp_filter:
+        keep = cluster.pp_cluster_filter(labels, obj_tau, p.pp_percentile, p.pp_gamma)
+        members = [m for m, k in zip(members, keep) if k]
+    info["after_pp_filter"] = len(members)
+
+    # the cheap common-sense rules first, so boxes are fitted only where they can survive
+    n_pts = np.array([len(m) for m in members], np.int64)
+    low, high = filters.cluster_heights(obj_h, members) if members else (np.zeros(0), np.zeros(0))
+    pre = (n_pts >= p.min_points) & (high > p.min_max_height) & (low < p.max_min_height)
+    members = [m for m, k in zip(members, pre) if k]
+    n_pts, low, high = n_pts[pre], low[pre], high[pre]
+    boxes = box_fit.fit_boxes(obj, members, plane, d0=p.d0, step_deg=p.angle_step_deg,
+                              edge_choice=p.edge_choice, fast=fast)
+    sane = filters.common_sense_mask(n_pts, boxes, low, high, p.min_points, (p.min_volume, p.max_volume),
+                                     p.min_max_height, p.max_min_height)
+    boxes, n_pts = boxes[sane], n_pts[sane]
+    info["after_common_sense"] = len(boxes)
+
+    keep = filters.seed_nms(boxes, n_pts, p.nms_iou)
+    boxes, n_pts = boxes[keep], n_pts[keep]
+    info["after_nms"] = len(boxes)
+    return boxes, n_pts
+
+
 # ----------------------------------------------------------------------------- one frame
 def seeds_for_frame(points, tau, calib, image_size, params: SeedParams | dict | None = None,
                     fast: bool = True):
@@ -209,29 +243,7 @@ def seeds_for_frame(points, tau, calib, image_size, params: SeedParams | dict | 
 
     g = graph.mutual_knn_graph(obj, obj_tau, k=p.knn, radius=p.graph_radius, weight=p.weight, fast=fast)
     labels = cluster.dbscan_graph(g, eps=p.eps, min_samples=p.min_samples, fast=fast)
-    members = cluster.cluster_members(labels)
-    info["n_clusters"] = len(members)
-    if p.pp_filter:
-        keep = cluster.pp_cluster_filter(labels, obj_tau, p.pp_percentile, p.pp_gamma)
-        members = [m for m, k in zip(members, keep) if k]
-    info["after_pp_filter"] = len(members)
-
-    # the cheap common-sense rules first, so boxes are fitted only where they can survive
-    n_pts = np.array([len(m) for m in members], np.int64)
-    low, high = filters.cluster_heights(obj_h, members) if members else (np.zeros(0), np.zeros(0))
-    pre = (n_pts >= p.min_points) & (high > p.min_max_height) & (low < p.max_min_height)
-    members = [m for m, k in zip(members, pre) if k]
-    n_pts, low, high = n_pts[pre], low[pre], high[pre]
-    boxes = box_fit.fit_boxes(obj, members, plane, d0=p.d0, step_deg=p.angle_step_deg,
-                              edge_choice=p.edge_choice, fast=fast)
-    sane = filters.common_sense_mask(n_pts, boxes, low, high, p.min_points, (p.min_volume, p.max_volume),
-                                     p.min_max_height, p.max_min_height)
-    boxes, n_pts = boxes[sane], n_pts[sane]
-    info["after_common_sense"] = len(boxes)
-
-    keep = filters.seed_nms(boxes, n_pts, p.nms_iou)
-    boxes, n_pts = boxes[keep], n_pts[keep]
-    info["after_nms"] = len(boxes)
+    boxes, n_pts = boxes_from_clusters(obj, obj_h, obj_tau, labels, plane, p, fast, info)
     if p.fov and len(boxes):
         inside = filters.fov_mask(boxes, calib, image_size)
         boxes, n_pts = boxes[inside], n_pts[inside]
