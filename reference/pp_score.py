@@ -59,7 +59,7 @@ from modest_bench.errors import ContractError, DataError, check_param
 from modest_bench.executors import default_workers, map_frames
 from modest_bench.io_utils import read_json_if_exists, save_npy, write_json
 
-from .aggregate import RadiusIndex, ScanCache, aggregate_traversal, load_scan, query_order, scan_to_world
+from .aggregate import RadiusIndex, ScanCache, aggregate_traversal, load_scan, query_order, read_scan
 
 __all__ = ["PP_SCORE_VERSION", "radius_counts_reference", "radius_counts", "pp_score_reference",
            "pp_score_from_counts", "compute_pp_scores", "load_pp_score", "read_manifest", "read_last_run"]
@@ -197,10 +197,9 @@ def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanC
     cache = _SCAN_CACHE if cache is None else cache
     queries, orders, counts = {}, {}, {}
     for fid, travs in chunk:
-        xyz, pose = load_scan(data, fid)
-        queries[fid] = scan_to_world(xyz, pose)
+        queries[fid] = read_scan(data, fid).world()
         orders[fid] = query_order(queries[fid], radius)  # shared by the frame's T indexes
-        counts[fid] = np.zeros((len(xyz), len(travs)), np.int64)
+        counts[fid] = np.zeros((len(queries[fid]), len(travs)), np.int64)
     # sequence -> the (frame, column, scans) that query it
     uses: dict = {}
     for fid, travs in chunk:
@@ -213,7 +212,9 @@ def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanC
         for fid, _, frames in jobs:
             for s in frames:
                 roles.setdefault(s, f"traversal {seq} of frame {fid}")
-        index = RadiusIndex.from_clouds([cache.world(data, s, roles[s]) for s in scan_ids], radius)
+        # only the points the chunk's queries can reach
+        index = RadiusIndex.from_scans([cache.scan(data, s, roles[s]) for s in scan_ids], radius,
+                                       near=[queries[fid] for fid, _, _ in jobs])
         for fid, col, frames in jobs:
             mask = np.zeros(len(scan_ids), bool)
             mask[[position[s] for s in frames]] = True
