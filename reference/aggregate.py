@@ -412,6 +412,19 @@ def _column_keys(xyz, pose, transform, origin, inv_cell, ny):
     return out
 
 
+@njit(cache=True, inline="always")
+def _place(k, i, b_px, b_py, b_pz, b_group, b_layer, px, py, pz, perm, pl, group_pos, group_fill):
+    """Bucket point i goes to sorted position k."""
+    px[k] = b_px[i]
+    py[k] = b_py[i]
+    pz[k] = b_pz[i]
+    perm[k] = i
+    pl[k] = b_layer[i]
+    g = b_group[i]
+    group_pos[group_fill[g]] = k
+    group_fill[g] += 1
+
+
 @njit(cache=True)
 def _sort_strips(strip_start, strip_shift, ncols, nz, n_groups, b_px, b_py, b_pz, b_group, b_col, b_layer,
                  px, py, pz, perm, pl, group_pos):
@@ -464,6 +477,11 @@ def _sort_strips(strip_start, strip_shift, ncols, nz, n_groups, b_px, b_py, b_pz
             table_layer[c] = lmin
             if lmax - lmin + 2 <= 2 * (s1 - s0) + 16:
                 table_start[c + 1] = lmax - lmin + 2
+            if lmin == lmax:  # one layer (most of the ground): already in order
+                for t in range(s0 - b0, s1 - b0):
+                    _place(s0 + t - (s0 - b0), by_col[t], b_px, b_py, b_pz, b_group, b_layer, px, py, pz, perm,
+                           pl, group_pos, group_fill)
+                continue
             for v in range(lmax - lmin + 2):
                 hist[v] = 0
             for t in range(s0 - b0, s1 - b0):
@@ -476,14 +494,7 @@ def _sort_strips(strip_start, strip_shift, ncols, nz, n_groups, b_px, b_py, b_pz
                 v = b_layer[i] - lmin
                 k = hist[v]
                 hist[v] = k + 1
-                px[k] = b_px[i]
-                py[k] = b_py[i]
-                pz[k] = b_pz[i]
-                perm[k] = i
-                pl[k] = b_layer[i]
-                g = b_group[i]
-                group_pos[group_fill[g]] = k
-                group_fill[g] += 1
+                _place(k, i, b_px, b_py, b_pz, b_group, b_layer, px, py, pz, perm, pl, group_pos, group_fill)
     for c in range(ncols):
         table_start[c + 1] += table_start[c]
     table = np.empty(table_start[ncols], np.int32)
@@ -679,9 +690,128 @@ def _range_count4(px, py, pz, x, y, z, r2_lo, r2_hi, c):
     c[3] = c3
 
 
+@njit(cache=True, fastmath={"contract"})
+def _range_count2(px, py, pz, x, y, z, r2_lo, r2_hi, c):
+    """:func:`_range_count` for two queries at once, into c[0], c[1]."""
+    x0 = x[0]
+    x1 = x[1]
+    y0 = y[0]
+    y1 = y[1]
+    z0 = z[0]
+    z1 = z[1]
+    c0 = np.int32(0)
+    c1 = np.int32(0)
+    for j in range(px.shape[0]):
+        u = px[j]
+        v = py[j]
+        w = pz[j]
+        dx = u - x0
+        dy = v - y0
+        dz = w - z0
+        s = dx * dx + dy * dy + dz * dz
+        c0 += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
+        dx = u - x1
+        dy = v - y1
+        dz = w - z1
+        s = dx * dx + dy * dy + dz * dz
+        c1 += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
+    c[0] = c0
+    c[1] = c1
+
+
+@njit(cache=True, fastmath={"contract"})
+def _range_count8(px, py, pz, x, y, z, r2_lo, r2_hi, c):
+    """:func:`_range_count` for eight queries at once, into c."""
+    x0 = x[0]
+    y0 = y[0]
+    z0 = z[0]
+    c0 = np.int32(0)
+    x1 = x[1]
+    y1 = y[1]
+    z1 = z[1]
+    c1 = np.int32(0)
+    x2 = x[2]
+    y2 = y[2]
+    z2 = z[2]
+    c2 = np.int32(0)
+    x3 = x[3]
+    y3 = y[3]
+    z3 = z[3]
+    c3 = np.int32(0)
+    x4 = x[4]
+    y4 = y[4]
+    z4 = z[4]
+    c4 = np.int32(0)
+    x5 = x[5]
+    y5 = y[5]
+    z5 = z[5]
+    c5 = np.int32(0)
+    x6 = x[6]
+    y6 = y[6]
+    z6 = z[6]
+    c6 = np.int32(0)
+    x7 = x[7]
+    y7 = y[7]
+    z7 = z[7]
+    c7 = np.int32(0)
+    for j in range(px.shape[0]):
+        u = px[j]
+        v = py[j]
+        w = pz[j]
+        dx = u - x0
+        dy = v - y0
+        dz = w - z0
+        s = dx * dx + dy * dy + dz * dz
+        c0 += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
+        dx = u - x1
+        dy = v - y1
+        dz = w - z1
+        s = dx * dx + dy * dy + dz * dz
+        c1 += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
+        dx = u - x2
+        dy = v - y2
+        dz = w - z2
+        s = dx * dx + dy * dy + dz * dz
+        c2 += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
+        dx = u - x3
+        dy = v - y3
+        dz = w - z3
+        s = dx * dx + dy * dy + dz * dz
+        c3 += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
+        dx = u - x4
+        dy = v - y4
+        dz = w - z4
+        s = dx * dx + dy * dy + dz * dz
+        c4 += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
+        dx = u - x5
+        dy = v - y5
+        dz = w - z5
+        s = dx * dx + dy * dy + dz * dz
+        c5 += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
+        dx = u - x6
+        dy = v - y6
+        dz = w - z6
+        s = dx * dx + dy * dy + dz * dz
+        c6 += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
+        dx = u - x7
+        dy = v - y7
+        dz = w - z7
+        s = dx * dx + dy * dy + dz * dz
+        c7 += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
+    c[0] = c0
+    c[1] = c1
+    c[2] = c2
+    c[3] = c3
+    c[4] = c4
+    c[5] = c5
+    c[6] = c6
+    c[7] = c7
+
+
 #: queries of one column (x-y cell) and within this many cells in z go through the
 #: points together, up to four at a time: they share the look-ups and the runs
-_BLOCK_DZ = 1.0
+_BLOCK_DZ = 2.0
+_BLOCK = 8
 
 
 @njit(cache=True)
@@ -692,12 +822,12 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
     r2_lo, r2_hi = _float32_band(r2, a, (nz + 4) * h_layer)
     # columns are half the radius wide: neighbours lie within two columns
     cols = np.zeros(25, np.int64)
-    bq = np.zeros(4, np.int64)  # the block's queries
-    x32 = np.zeros(4, np.float32)
-    y32 = np.zeros(4, np.float32)
-    z32 = np.zeros(4, np.float32)
-    cnt = np.zeros(4, np.int64)
-    packed = np.zeros(4, np.int32)
+    bq = np.zeros(_BLOCK, np.int64)  # the block's queries
+    x32 = np.zeros(_BLOCK, np.float32)
+    y32 = np.zeros(_BLOCK, np.float32)
+    z32 = np.zeros(_BLOCK, np.float32)
+    cnt = np.zeros(_BLOCK, np.int64)
+    packed = np.zeros(_BLOCK, np.int32)
     prev_x = np.int64(-1 << 40)
     prev_y = prev_x
     n = order.shape[0]
@@ -715,7 +845,7 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
         # the block: the next queries of this column, close in z
         bq[0] = i
         nq = 1
-        while nq < 4 and ii + nq < n:
+        while nq < _BLOCK and ii + nq < n:
             j = order[ii + nq]
             if (np.floor((queries[j, 0] - origin[0]) * inv_cell) != fx
                     or np.floor((queries[j, 1] - origin[1]) * inv_cell) != fy
@@ -724,7 +854,7 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
             bq[nq] = j
             nq += 1
         ii += nq
-        for t in range(nq, 4):  # unused lanes repeat the first query
+        for t in range(nq, _BLOCK):  # unused lanes repeat the first query
             bq[t] = i
         xlo = queries[i, 0]
         xhi = xlo
@@ -751,7 +881,7 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
                     k += 1
             prev_x = cx
             prev_y = cy
-        for t in range(4):
+        for t in range(_BLOCK):
             z32[t] = np.float32(queries[bq[t], 2] - origin[2])
             cnt[t] = 0
         zq_lo = (zlo - origin[2]) * inv_layer
@@ -759,7 +889,7 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
         k = -1
         for ix in range(cx - 2, cx + 3):
             x0 = origin[0] + ix * a
-            for t in range(4):
+            for t in range(_BLOCK):
                 x32[t] = np.float32(queries[bq[t], 0] - x0)
             # from the block's box to the column's x extent, widened far above the
             # rounding of a point's cell
@@ -804,7 +934,7 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
                         continue
                 if run_lo < run_hi:
                     y0 = origin[1] + run_block * a
-                    for t in range(4):
+                    for t in range(_BLOCK):
                         y32[t] = np.float32(queries[bq[t], 1] - y0)
                     for s0 in range(run_lo, run_hi, _RANGE_MAX):
                         s1 = min(s0 + _RANGE_MAX, run_hi)
@@ -812,8 +942,12 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
                             c_pk = _range_count(px[s0:s1], py[s0:s1], pz[s0:s1], x32[0], y32[0], z32[0],
                                                 r2_lo, r2_hi)
                             packed[0] = c_pk
-                        else:
+                        elif nq == 2:
+                            _range_count2(px[s0:s1], py[s0:s1], pz[s0:s1], x32, y32, z32, r2_lo, r2_hi, packed)
+                        elif nq <= 4:
                             _range_count4(px[s0:s1], py[s0:s1], pz[s0:s1], x32, y32, z32, r2_lo, r2_hi, packed)
+                        else:
+                            _range_count8(px[s0:s1], py[s0:s1], pz[s0:s1], x32, y32, z32, r2_lo, r2_hi, packed)
                         for t in range(nq):
                             c_lo = packed[t] & 0xFFFF
                             if c_lo == packed[t] >> 16:
