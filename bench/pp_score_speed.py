@@ -34,7 +34,7 @@ from numba import njit
 from modest_bench.executors import default_workers
 from modest_bench.io_utils import write_json, write_jsonl
 from modest_bench.kitti import write_pose, write_velodyne
-from modest_bench.reference.aggregate import RadiusIndex, scan_to_world
+from modest_bench.reference.aggregate import RadiusIndex, Scan
 from modest_bench.reference.pp_score import compute_pp_scores, load_pp_score, pp_score_from_counts
 
 SENSOR_HEIGHT = 1.8
@@ -181,8 +181,10 @@ def main(argv=None) -> int:
               f"{n_pts:,.0f} points a scan (built in {time.perf_counter() - t0:.0f} s)", file=sys.stderr)
         ids = (tmp / "ImageSets" / "train.txt").read_text().split()
         # load every compiled kernel outside the timing (the peer has none to load)
-        index = RadiusIndex.from_clouds([scan_to_world(np.zeros((2, 3), np.float32), np.eye(4))] * 2, 0.3)
+        tiny = Scan(np.zeros((2, 4), np.float32), np.eye(4), np.zeros(3), np.full(3, 1e-3))
+        index = RadiusIndex.from_scans([tiny, tiny], 0.3, near=[np.zeros((1, 3))])
         index.count(np.zeros((1, 3)), np.array([True, False]))
+        RadiusIndex.from_clouds([np.zeros((2, 3))] * 2, 0.3).count(np.zeros((1, 3)))
         pp_score_from_counts(np.ones((1, 2), np.int64))
         t = time.perf_counter()
         compute_pp_scores(tmp, workers=1, fast=True, overwrite=True, progress=False)

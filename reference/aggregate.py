@@ -27,7 +27,9 @@ decides (points at exactly ``r`` count).
 
 from __future__ import annotations
 
+import ctypes
 import os
+import sys
 import weakref
 from collections import OrderedDict
 from typing import NamedTuple
@@ -219,7 +221,7 @@ class ScanCache:
         Points kept over all cached scans (16 bytes a point).
     """
 
-    def __init__(self, max_points: int = 24_000_000):
+    def __init__(self, max_points: int = 16_000_000):
         self.max_points = int(max_points)
         self._items: OrderedDict = OrderedDict()
         self._points = 0
@@ -530,7 +532,8 @@ def _bounds(pts):
 # ----------------------------------------------------------------------------- count
 @njit(cache=True)
 def _query_order(queries, origin, inv_cell):
-    """Queries sorted by cell, so consecutive queries share their column look-ups."""
+    """Queries sorted by cell, so consecutive queries share their column look-ups and
+    those of a column close in z go through the points together."""
     n = queries.shape[0]
     keys = np.empty(n, np.int64)
     for i in range(n):
@@ -822,6 +825,9 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
     r2_lo, r2_hi = _float32_band(r2, a, (nz + 4) * h_layer)
     # columns are half the radius wide: neighbours lie within two columns
     cols = np.zeros(25, np.int64)
+    col_e0 = np.zeros(25, np.int64)
+    col_ne = np.zeros(25, np.int64)
+    col_lm = np.zeros(25, np.int64)
     bq = np.zeros(_BLOCK, np.int64)  # the block's queries
     x32 = np.zeros(_BLOCK, np.float32)
     y32 = np.zeros(_BLOCK, np.float32)
@@ -849,12 +855,13 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
             j = order[ii + nq]
             if (np.floor((queries[j, 0] - origin[0]) * inv_cell) != fx
                     or np.floor((queries[j, 1] - origin[1]) * inv_cell) != fy
-                    or not (0.0 <= (queries[j, 2] - queries[i, 2]) * inv_cell <= _BLOCK_DZ)):
+                    or abs(queries[j, 2] - queries[i, 2]) * inv_cell > _BLOCK_DZ):
                 break
             bq[nq] = j
             nq += 1
         ii += nq
-        for t in range(nq, _BLOCK):  # unused lanes repeat the first query
+        lanes = 1 if nq == 1 else 2 if nq == 2 else 4 if nq <= 4 else _BLOCK  # the pass that takes them
+        for t in range(nq, lanes):  # unused lanes repeat the first query
             bq[t] = i
         xlo = queries[i, 0]
         xhi = xlo
@@ -873,15 +880,20 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
         cx = np.int64(fx)
         cy = np.int64(fy)
         if cx != prev_x or cy != prev_y:
+            # the 5 x 5 columns' tables, looked up once for every block of this column
             k = 0
             for ix in range(cx - 2, cx + 3):
                 for iy in range(cy - 2, cy + 3):
                     c = _column(ix, iy, nx, ny, col_keys)
                     cols[k] = c if c >= 0 and start[c] < start[c + 1] else -1
+                    if cols[k] >= 0:
+                        col_e0[k] = table_start[c]
+                        col_ne[k] = table_start[c + 1] - table_start[c]
+                        col_lm[k] = table_layer[c]
                     k += 1
             prev_x = cx
             prev_y = cy
-        for t in range(_BLOCK):
+        for t in range(lanes):
             z32[t] = np.float32(queries[bq[t], 2] - origin[2])
             cnt[t] = 0
         zq_lo = (zlo - origin[2]) * inv_layer
@@ -889,7 +901,7 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
         k = -1
         for ix in range(cx - 2, cx + 3):
             x0 = origin[0] + ix * a
-            for t in range(_BLOCK):
+            for t in range(lanes):
                 x32[t] = np.float32(queries[bq[t], 0] - x0)
             # from the block's box to the column's x extent, widened far above the
             # rounding of a point's cell
@@ -918,10 +930,10 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
                     h = (np.sqrt(r2 - d2) + 1e-7) * inv_layer
                     l0 = np.int64(np.floor(zq_lo - h))
                     l1 = np.int64(np.floor(zq_hi + h)) + 1
-                    e0 = table_start[c]
-                    ne = table_start[c + 1] - e0
+                    e0 = col_e0[k]
+                    ne = col_ne[k]
                     if ne > 0:
-                        lm = table_layer[c]
+                        lm = col_lm[k]
                         lo = np.int64(table[e0 + min(max(l0 - lm, 0), ne - 1)])
                         hi = np.int64(table[e0 + min(max(l1 - lm, 0), ne - 1)])
                     else:  # rare: a column without a table
@@ -934,7 +946,7 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
                         continue
                 if run_lo < run_hi:
                     y0 = origin[1] + run_block * a
-                    for t in range(_BLOCK):
+                    for t in range(lanes):
                         y32[t] = np.float32(queries[bq[t], 1] - y0)
                     for s0 in range(run_lo, run_hi, _RANGE_MAX):
                         s1 = min(s0 + _RANGE_MAX, run_hi)
@@ -993,6 +1005,25 @@ def _world_cloud(pts: np.ndarray) -> tuple:
     return (pts, _IDENTITY, False, lo, hi)
 
 
+def _no_huge_pages(buf: np.ndarray) -> None:
+    """Ask Linux for small pages for a fresh buffer. NumPy asks for transparent huge
+    pages for large arrays; the kernel then compacts memory to find them at the first
+    touch, 3 to 8 times slower than small pages here (1 GB: 1.2-2.8 s against 0.36 s).
+    A buffer that is reused gains nothing from them afterwards."""
+    if _MADVISE is None or buf.nbytes < (1 << 22):
+        return
+    start = -(-buf.ctypes.data // 4096) * 4096
+    end = (buf.ctypes.data + buf.nbytes) // 4096 * 4096
+    if end > start:
+        _MADVISE(ctypes.c_void_p(start), ctypes.c_size_t(end - start), 15)  # MADV_NOHUGEPAGE
+
+
+try:
+    _MADVISE = ctypes.CDLL(None, use_errno=True).madvise if sys.platform.startswith("linux") else None
+except (OSError, AttributeError):
+    _MADVISE = None
+
+
 class _Arena:
     """Large buffers handed from released indexes to the next ones.
 
@@ -1014,7 +1045,9 @@ class _Arena:
             self._free = [b for b in self._free if b is not buf]
             return buf
         # a little room, so that the next index of about this size fits
-        return np.empty(max(int(nbytes * 1.125), 1), np.uint8)
+        buf = np.empty(max(int(nbytes * 1.125), 1), np.uint8)
+        _no_huge_pages(buf)
+        return buf
 
     def give(self, buf: np.ndarray) -> None:
         self._free.append(buf)
