@@ -9,15 +9,18 @@ Two implementations:
 
 * the reference, :func:`aggregate_traversal`, does what the paper says: every scan of
   the traversal transformed into the origin's LiDAR frame, concatenated;
-* the fast path keeps every cloud in **world** coordinates, so one index serves every
-  origin frame that looks at the same scans. :class:`ScanCache` keeps per-scan world
-  clouds (an LRU keyed by the scan id and the files' stat), and :class:`RadiusIndex` is a
-  grid of half-radius x-y columns, points sorted by column then z layer, over the union
-  of every scan a run of consecutive origin frames needs from one sequence, every point
+* the fast path works in **world** coordinates, so one index serves every origin frame
+  that looks at the same scans. :class:`ScanCache` keeps checked scans as read (float32,
+  an LRU keyed by the scan id and the files' stat), and :class:`RadiusIndex` is a grid of
+  r / 2 x-y columns, points sorted by column then r / 4 z layer, over the union of every
+  scan a run of consecutive origin frames needs from one sequence (transformed to world
+  while sorted in, and only the points those frames' queries can reach), every point
   tagged with the scan it came from; a query counts only the scans of its frame's
   traversal (``group_mask``). Neighbouring origin frames of a sequence select mostly the
   same scans, so one index is built for a run of them instead of one per frame and
-  traversal.
+  traversal. A query takes, over each of the 5 x 5 columns around it, only the layers
+  its sphere reaches above that column; up to eight queries of one column go through
+  those points together.
 
 The count is exact: a float32 pass decides every point farther than float32 rounding
 from ``r``, and the rest are decided by ``|p - q|^2 <= r^2`` in float64 in the order
@@ -1092,7 +1095,9 @@ class RadiusIndex:
     skips those whose x-y square is beyond r, and over each of the others takes the
     layers the sphere reaches above that square (a per-column table gives their
     positions); those of back-to-back columns of a row are checked as one run in one
-    vectorised float32 pass. Float32 can only be wrong within a bounded band around r
+    vectorised float32 pass. Queries of one column within 0.3 m in z (up to eight, in
+    the visiting order) share that pass: their union of layers, one distance each per
+    point. Float32 can only be wrong within a bounded band around r
     (x and y are stored relative to their column, so that band is ~1e-7 m^2 wide); a
     run with a point in the band is decided again in float64 in scipy's order. Counts
     therefore equal ``cKDTree(points).query_ball_point(q, r, return_length=True)``.

@@ -23,7 +23,8 @@ from modest_bench.geometry import labels_to_lidar, lidar_to_labels, points_in_bo
 from modest_bench.io_utils import write_json, write_jsonl
 from modest_bench.kitti import Calib, write_calib, write_labels, write_pose, write_velodyne
 from modest_bench.reference import pp_score as pp
-from modest_bench.reference.aggregate import RadiusIndex, ScanCache, aggregate_traversal, query_order
+from modest_bench.reference.aggregate import (RadiusIndex, Scan, ScanCache, _world_bounds, aggregate_traversal,
+                                              query_order)
 
 ROAD_YAW = math.radians(30.0)
 ROAD_ORIGIN = np.array([1200.0, 640.0])
@@ -179,6 +180,17 @@ def _clouds_cases():
     # a pole: every point in one column, over 30 m of layers
     pole = np.column_stack([rng.uniform(0, 0.1, 3000), rng.uniform(0, 0.1, 3000), rng.uniform(0, 30, 3000)])
     cases["one_tall_column"] = (pole[::10] + rng.normal(0, 0.05, (300, 3)), [pole, pole[::7]])
+    # queries in blocks (many in one column, close in z: they go through the points
+    # together), each with points a hair either side of r in world coordinates
+    qb = np.repeat(rng.uniform(-1, 1, (6, 3)) + [817.2, -403.6, 7.3], 9, axis=0)
+    qb += rng.uniform(-0.07, 0.07, qb.shape) * [1, 1, 3]
+    dirs = rng.normal(size=(len(qb), 30, 3))
+    dirs /= np.linalg.norm(dirs, axis=2, keepdims=True)
+    shell = qb[:, None] + dirs * (0.3 * (1 + rng.choice(rel, (len(qb), 30))))[..., None]
+    cases["query_blocks_hair_from_r"] = (qb, [shell.reshape(-1, 3), shell[::3].reshape(-1, 3)])
+    # a column with a few points kilometres apart in z: too sparse for a layer table
+    far = np.array([[0.01, 0.02, 0.0], [0.02, 0.01, 0.1], [0.0, 0.0, 900.0], [0.05, 0.05, 1800.0]])
+    cases["column_without_layer_table"] = (far + [0.1, 0.0, 0.05], [far, far[1:]])
     # more points in reach than one packed int32 counter run holds (32767)
     blob = rng.uniform(0, 0.1, (70000, 3))
     cases["dense_blob"] = (rng.uniform(-0.1, 0.2, (100, 3)), [blob, blob[:30000]])
@@ -227,6 +239,67 @@ def test_group_mask_counts_only_those_scans():
         # the visiting order is only for speed: the shared order or any other gives the same
         np.testing.assert_array_equal(index.count(q, m, query_order(q, 0.3)), want)
         np.testing.assert_array_equal(index.count(q, m, rng.permutation(len(q))), want)
+
+
+def _random_scans(rng, n_scans=4, n=3000):
+    """Scans (float32, LiDAR frame) with turned, far-off poses, as read from disk."""
+    scans = []
+    for k in range(n_scans):
+        yaw = rng.uniform(-math.pi, math.pi)
+        pose = np.eye(4)
+        pose[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+        pose[:3, 3] = [1834.5 + k * 0.7, -977.25 + k * 0.3, 12.0]
+        pts = np.column_stack([rng.uniform(-4, 4, (n, 3)), rng.uniform(0, 1, n)]).astype(np.float32)
+        scans.append(Scan(pts, pose, *_world_bounds(pts[:, :3].min(0), pts[:, :3].max(0), pose)))
+    return scans
+
+
+def test_index_from_scans_counts_their_world_points():
+    # from_scans transforms the float32 scans while sorting them in: the points must be
+    # bit for bit those of Scan.world(), so queries a rounding from r agree with cKDTree
+    rng = np.random.default_rng(21)
+    scans = _random_scans(rng)
+    world = [s.world() for s in scans]
+    q = np.concatenate([w[rng.choice(len(w), 200)] for w in world])
+    q = q + np.array([[0.3, 0, 0], [0, -0.3, 0], [0, 0, 0.3], [0.1, 0.2, 0.2]])[rng.integers(0, 4, len(q))]
+    want = pp.radius_counts_reference(q, [np.concatenate(world)], 0.3)[:, 0]
+    np.testing.assert_array_equal(RadiusIndex.from_scans(scans, 0.3).count(q), want)
+    np.testing.assert_array_equal(RadiusIndex.from_clouds(world, 0.3).count(q), want)
+    mask = np.array([True, False, True, True])
+    want_masked = pp.radius_counts_reference(q, [np.concatenate([w for w, m in zip(world, mask) if m])], 0.3)
+    np.testing.assert_array_equal(RadiusIndex.from_scans(scans, 0.3).count(q, mask), want_masked[:, 0])
+
+
+def test_index_near_its_queries_keeps_their_counts_and_refuses_others():
+    rng = np.random.default_rng(22)
+    scans = _random_scans(rng)
+    world = np.concatenate([s.world() for s in scans])
+    near = [world[rng.choice(len(world), 300)] + rng.normal(0, 0.1, (300, 3)) for _ in range(2)]
+    full = RadiusIndex.from_scans(scans, 0.3)
+    kept = RadiusIndex.from_scans(scans, 0.3, near=near)
+    assert kept.n < full.n  # points out of every query's reach are left out
+    for q in near:
+        np.testing.assert_array_equal(kept.count(q), full.count(q))
+        np.testing.assert_array_equal(kept.count(q), pp.radius_counts_reference(q, [world], 0.3)[:, 0])
+    far_query = np.array([[world[:, 0].max() - 0.01, world[:, 1].min() + 0.01, 12.0]])
+    if kept._has_query is not None:
+        with pytest.raises(ValueError, match="no column of the queries"):
+            kept.count(np.concatenate([near[0], far_query]))
+
+
+def test_released_index_buffers_serve_the_next_index_only():
+    # indexes reuse the buffers of released ones: a live index must never share them
+    rng = np.random.default_rng(23)
+    clouds = [rng.uniform(-2, 2, (20000, 3)) for _ in range(3)]
+    q = rng.uniform(-2, 2, (500, 3))
+    want = [pp.radius_counts_reference(q, [c], 0.3)[:, 0] for c in clouds]
+    a = RadiusIndex(clouds[0], 0.3)
+    b = RadiusIndex(clouds[1], 0.3)
+    np.testing.assert_array_equal(a.count(q), want[0])
+    del a  # its buffer goes back to the arena
+    c = RadiusIndex(clouds[2], 0.3)  # and may be this one's
+    np.testing.assert_array_equal(b.count(q), want[1])
+    np.testing.assert_array_equal(c.count(q), want[2])
 
 
 def test_traversals_sharing_a_sequence_and_scans(world):
