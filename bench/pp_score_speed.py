@@ -31,10 +31,11 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from modest_bench.dataset import Dataset
 from modest_bench.executors import default_workers
 from modest_bench.io_utils import write_json, write_jsonl
 from modest_bench.kitti import write_pose, write_velodyne
-from modest_bench.reference.aggregate import RadiusIndex, Scan
+from modest_bench.reference.aggregate import RadiusIndex, Scan, query_order, read_scan
 from modest_bench.reference.pp_score import compute_pp_scores, load_pp_score, pp_score_from_counts
 
 SENSOR_HEIGHT = 1.8
@@ -180,11 +181,13 @@ def main(argv=None) -> int:
         print(f"dataset: {args.frames} origin frames, T={args.traversals}, {args.scans} scans a traversal, "
               f"{n_pts:,.0f} points a scan (built in {time.perf_counter() - t0:.0f} s)", file=sys.stderr)
         ids = (tmp / "ImageSets" / "train.txt").read_text().split()
-        # load every compiled kernel outside the timing (the peer has none to load)
-        tiny = Scan(np.zeros((2, 4), np.float32), np.eye(4), np.zeros(3), np.full(3, 1e-3))
-        index = RadiusIndex.from_scans([tiny, tiny], 0.3, near=[np.zeros((1, 3))])
-        index.count(np.zeros((1, 3)), np.array([True, False]))
-        RadiusIndex.from_clouds([np.zeros((2, 3))] * 2, 0.3).count(np.zeros((1, 3)))
+        # load every compiled kernel outside the timing (the peer has none to load): one
+        # scan of the split, read and indexed as the run does, on a few of its points
+        scan = read_scan(Dataset(tmp), ids[0])
+        scan = Scan(scan.points[:100], scan.pose, scan.lo, scan.hi)
+        q = scan.world()
+        index = RadiusIndex.from_scans([scan, scan], 0.3, near=[q])
+        index.count(q, np.array([True, False]), query_order(q, 0.3))
         pp_score_from_counts(np.ones((1, 2), np.int64))
         t = time.perf_counter()
         compute_pp_scores(tmp, workers=1, fast=True, overwrite=True, progress=False)

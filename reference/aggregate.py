@@ -373,15 +373,19 @@ def _strip_scatter(xyz, pose, transform, groups, group, origin, inv_cell, inv_la
 
 
 @njit(cache=True)
-def _reach(queries, origin, inv_cell, nx, ny):
-    """Columns (dense, nx * ny) within two columns of a query's: the only ones whose
-    points a query can reach; and whether each column holds a query."""
-    has_query = np.zeros(nx * ny, np.bool_)
+def _mark_queries(queries, origin, inv_cell, nx, ny, has_query):
+    """Mark the (dense) columns that hold a query."""
     for i in range(queries.shape[0]):
         ix = _cell(queries[i, 0], origin[0], inv_cell)
         iy = _cell(queries[i, 1], origin[1], inv_cell)
         if 0 <= ix < nx and 0 <= iy < ny:
             has_query[ix * ny + iy] = True
+
+
+@njit(cache=True)
+def _reach(has_query, nx, ny):
+    """Columns within two columns of one that holds a query: the only ones whose points
+    a query can reach."""
     along_y = np.zeros(nx * ny, np.bool_)
     for ix in range(nx):
         for iy in range(ny):
@@ -394,7 +398,7 @@ def _reach(queries, origin, inv_cell, nx, ny):
             if along_y[ix * ny + iy]:
                 for t in range(max(ix - 2, 0), min(ix + 3, nx)):
                     reach[t * ny + iy] = True
-    return reach, has_query
+    return reach
 
 
 @njit(cache=True)
@@ -1180,14 +1184,11 @@ class RadiusIndex:
         keep = np.zeros(0, np.bool_)
         self._has_query = None
         if near is not None and self._col_keys.size == 0 and filled:
-            reach = np.zeros(ncols, np.bool_)
             self._has_query = np.zeros(ncols, np.bool_)
             for q in near:
-                r, h = _reach(np.ascontiguousarray(q, np.float64).reshape(-1, 3), self._origin, self._inv_cell,
-                              nx, ny)
-                reach |= r
-                self._has_query |= h
-            keep = reach
+                _mark_queries(np.ascontiguousarray(q, np.float64).reshape(-1, 3), self._origin, self._inv_cell,
+                              nx, ny, self._has_query)
+            keep = _reach(self._has_query, nx, ny)
         # strips of consecutive columns of ~_STRIP_POINTS points: the points go to their
         # strip's bucket first (a few hundred write streams), then each strip is sorted
         # in cache
