@@ -731,7 +731,9 @@ def _range_count2(px, py, pz, x, y, z, r2_lo, r2_hi, c):
 
 @njit(cache=True, fastmath={"contract"})
 def _range_count8(px, py, pz, x, y, z, r2_lo, r2_hi, c):
-    """:func:`_range_count` for eight queries at once, into c."""
+    """:func:`_range_count` for eight queries at once, into c. Written out lane by lane:
+    scalar queries and counters are what LLVM vectorises over the points (an inner loop
+    over an array of lanes is not)."""
     x0 = x[0]
     y0 = y[0]
     z0 = z[0]
@@ -818,8 +820,9 @@ def _range_count8(px, py, pz, x, y, z, r2_lo, r2_hi, c):
     c[7] = c7
 
 
-#: queries of one column (x-y cell) and within this many cells in z go through the
-#: points together, up to four at a time: they share the look-ups and the runs
+#: queries of one column (x-y cell) and within this many cells (0.3 m) in z of the
+#: first go through the points together, up to _BLOCK at a time (in a pass of 2, 4 or
+#: 8 lanes): they share the look-ups and the runs, one distance each per point
 _BLOCK_DZ = 2.0
 _BLOCK = 8
 

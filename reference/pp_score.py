@@ -18,7 +18,8 @@ Two paths that agree (identical counts, scores to 1e-6):
   entropy in NumPy;
 * fast: world-frame column grids (:class:`~modest_bench.reference.aggregate.RadiusIndex`),
   one per traversal sequence over every scan a run of ``chunk`` consecutive origin
-  frames needs, built once for the run; a numba entropy.
+  frames needs (only the points their queries can reach), built once for the run; a
+  numba entropy.
 
 On disk (DESIGN.md): ``DATA/pp_score/ID.npy`` float32 (N,), aligned with
 ``velodyne/ID.bin``, and ``DATA/pp_score/manifest.json``::
