@@ -597,19 +597,23 @@ _RANGE_MAX = 32767
 
 
 @njit(cache=True, fastmath={"contract"})
-def _range_count(px, py, pz, x, y, z, r2_lo, r2_hi):
+def _range_count(px, py, pz, x, y, z, r2_lo, r2_hi, c):
     # both counts packed in one int32 (low and high 16 bits), a plain loop from 0 over
-    # slices: this form LLVM vectorises (an offset start, int64 counters or
-    # two counters are two to four times slower). Fused multiply-adds only round less,
-    # so the band of _float32_band still holds.
-    c = np.int32(0)
+    # slices, the query read from and the count written to arrays: this form LLVM
+    # vectorises 8 wide (an offset start, int64 or two counters are two to four times
+    # slower, and scalar arguments and result make it 4 wide). Fused multiply-adds only
+    # round less, so the band of _float32_band still holds.
+    x0 = x[0]
+    y0 = y[0]
+    z0 = z[0]
+    c0 = np.int32(0)
     for j in range(px.shape[0]):
-        dx = px[j] - x
-        dy = py[j] - y
-        dz = pz[j] - z
+        dx = px[j] - x0
+        dy = py[j] - y0
+        dz = pz[j] - z0
         s = dx * dx + dy * dy + dz * dz
-        c += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
-    return c
+        c0 += np.int32(s <= r2_lo) + (np.int32(s <= r2_hi) << 16)
+    c[0] = c0
 
 
 @njit(cache=True)
@@ -961,9 +965,7 @@ def _count_kernel(queries, order, origin, inv_cell, inv_layer, nx, ny, nz, col_k
                     for s0 in range(run_lo, run_hi, _RANGE_MAX):
                         s1 = min(s0 + _RANGE_MAX, run_hi)
                         if nq == 1:
-                            c_pk = _range_count(px[s0:s1], py[s0:s1], pz[s0:s1], x32[0], y32[0], z32[0],
-                                                r2_lo, r2_hi)
-                            packed[0] = c_pk
+                            _range_count(px[s0:s1], py[s0:s1], pz[s0:s1], x32, y32, z32, r2_lo, r2_hi, packed)
                         elif nq == 2:
                             _range_count2(px[s0:s1], py[s0:s1], pz[s0:s1], x32, y32, z32, r2_lo, r2_hi, packed)
                         elif nq <= 4:
