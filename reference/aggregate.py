@@ -43,7 +43,8 @@ from numba import njit
 from modest_bench.dataset import Dataset, Traversal
 from modest_bench.errors import ContractError, DataError
 
-__all__ = ["Scan", "read_scan", "load_scan", "scan_to_world", "aggregate_traversal", "ScanCache", "RadiusIndex", "query_order"]
+__all__ = ["Scan", "read_scan", "load_scan", "scan_to_world", "aggregate_traversal", "ScanCache", "RadiusIndex",
+           "query_order"]
 
 #: a grid spans at most this many cells an axis (the query order packs 21 bits an axis)
 _AXIS_CELLS = (1 << 21) - 3
@@ -366,6 +367,8 @@ def _strip_scatter(xyz, pose, transform, groups, group, origin, inv_cell, inv_la
             ix = _cell(x, origin[0], inv_cell)
             iy = _cell(y, origin[1], inv_cell)
             c = np.searchsorted(col_keys, ix * ny + iy)
+            if some and not keep[c]:  # as _strip_counts: the two must agree
+                continue
             k = fill[c >> strip_shift]
             fill[c >> strip_shift] = k + 1
             _put(k, x, y, z, ix, iy, c, groups[i] if per_point else group, origin, a, inv_layer,
@@ -444,10 +447,11 @@ def _sort_strips(strip_start, strip_shift, ncols, nz, n_groups, b_px, b_py, b_pz
     Fills px, py, pz (N,) float32, perm (N,) the bucket position of each sorted point,
     pl (N,) its layer, group_pos (N,) the sorted positions of each group's points
     (CSR); returns (start (ncols + 1,), group_start (G + 1,), table_start (ncols + 1,),
-    table_layer (ncols,), table (E,)). The layer table of column c is ``table[table_start[c]:table_start[c+1]]``:
-    entry e is the first sorted position of layer ``table_layer[c] + e`` or above, the
-    last entry the column's end. A column with many more layers than points (a few
-    points far apart in z) has no table; it is searched."""
+    table_layer (ncols,), table (E,)). The layer table of column c is
+    ``table[table_start[c]:table_start[c + 1]]``: entry e is the first sorted position of
+    layer ``table_layer[c] + e`` or above, the last entry the column's end. A column
+    with many more layers than points (a few points far apart in z) has no table; it is
+    searched."""
     start = _bin_starts(b_col, ncols)
     group_start = _bin_starts(b_group, n_groups)
     group_fill = group_start[:-1].copy()
@@ -1106,9 +1110,9 @@ class RadiusIndex:
     positions); those of back-to-back columns of a row are checked as one run in one
     vectorised float32 pass. Queries of one column within 0.3 m in z (up to eight, in
     the visiting order) share that pass: their union of layers, one distance each per
-    point. Float32 can only be wrong within a bounded band around r
-    (x and y are stored relative to their column, so that band is ~1e-7 m^2 wide); a
-    run with a point in the band is decided again in float64 in scipy's order. Counts
+    point. Float32 can only be wrong within a bounded band around r (x and y are
+    stored relative to their column, so that band is ~1e-7 m^2 wide); a run with a
+    point in the band is decided again in float64 in scipy's order. Counts
     therefore equal ``cKDTree(points).query_ball_point(q, r, return_length=True)``.
     Building is O(N): the points go to strips of columns, then each strip is sorted in
     cache by two counting sorts.
