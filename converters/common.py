@@ -33,6 +33,7 @@ from modest_bench.io_utils import write_json, write_jsonl, write_text
 from modest_bench.kitti import GT_CLASSES, Calib
 
 from .kitti_writer import convert_frame, quaternion_matrix, remove_stale_tmp, source_points
+from .openpcdet_view import write_view
 from .split import split_sequences
 from .traversals import TraversalParams, build_traversal_index
 
@@ -219,6 +220,7 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     ids = {s: [j.id for j in kept if j.split == s and j.keyframe] for s in ("train", "test")}
     for name, key in (("train", "train"), ("test", "test"), ("val", "test")):
         write_text(out / "ImageSets" / f"{name}.txt", "".join(i + "\n" for i in ids[key]))
+    write_view(out)  # DATA/openpcdet: what OpenPCDet's KITTI loader reads (see openpcdet_view.py)
     index_rows = traversal_rows(kept, traversal)
     write_jsonl(out / "traversals.jsonl", index_rows)
     meta = _meta(kept, summaries, split, plan, class_map, traversal, index_rows, truncated)
