@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -36,11 +37,22 @@ def link(path: Path, target: str) -> None:
     """Make ``path`` a symlink to ``target`` (replacing whatever is there, atomically)."""
     if path.is_symlink() and os.readlink(path) == target:
         return
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)  # a copy that followed the links (shutil.copytree's default)
     tmp = path.with_name(f".{path.name}.link")
     if tmp.is_symlink() or tmp.exists():
         tmp.unlink()
     os.symlink(target, tmp)
     os.replace(tmp, path)
+
+
+def _write(path: Path, text: str) -> None:
+    """Write ``text`` unless the file holds it already (a resumed conversion touches nothing)."""
+    if path.is_symlink():
+        path.unlink()
+    elif path.is_file() and path.read_text() == text:
+        return
+    write_text(path, text)
 
 
 def _has_objects(path: Path) -> bool:
@@ -90,7 +102,7 @@ def write_view(data, splits: dict | None = None, dest=None, label_text=None) -> 
     src = data / "training"
     up = os.path.relpath(src, dest / "training")  # "../../training" inside DATA
     for name in ("train", "val", "test"):
-        write_text(dest / "ImageSets" / f"{name}.txt", "".join(i + "\n" for i in splits.get(name, [])))
+        _write(dest / "ImageSets" / f"{name}.txt", "".join(i + "\n" for i in splits.get(name, [])))
     for split_dir in ("training", "testing"):
         (dest / split_dir).mkdir(parents=True, exist_ok=True)
         for kind in LINKED:
@@ -103,9 +115,7 @@ def write_view(data, splits: dict | None = None, dest=None, label_text=None) -> 
         if text is None and _has_objects(src / "label_2" / f"{i}.txt"):
             link(path, f"../{up}/label_2/{i}.txt")
         else:
-            if path.is_symlink():
-                path.unlink()
-            write_text(path, text if text and text.strip() else DONTCARE)
+            _write(path, text if text and text.strip() else DONTCARE)
     _prune(labels, ids)
     if (src / "planes").is_dir():
         frames = {i: (None, float(k)) for k, i in enumerate(sorted(ids))}  # no frames.jsonl: id order
@@ -121,9 +131,7 @@ def write_view(data, splits: dict | None = None, dest=None, label_text=None) -> 
                 if text is None:
                     link(path, f"../{up}/planes/{i}.txt")
                 else:
-                    if path.is_symlink():
-                        path.unlink()
-                    write_text(path, text)
+                    _write(path, text)
             _prune(planes, ids)
     return dest
 

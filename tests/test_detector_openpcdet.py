@@ -1,7 +1,8 @@
-"""The ``openpcdet`` adapter, up to and through the subprocess calls, with a fake
-OpenPCDet: a checkout skeleton (configs as OpenPCDet lays them out) and a fake ``python``
-that honours the three command lines (create_kitti_infos, tools/train.py, tools/test.py)
-and their output files (infos, checkpoint, result.pkl)."""
+"""The ``openpcdet`` adapter's own logic (labels, config, paths, failures, CLI, selftrain)
+with a fake OpenPCDet: a checkout skeleton and a fake ``python`` for its three command
+lines. That it meets the real OpenPCDet (infos, GT database, config loading, dataloader,
+train.py / test.py argument parsing and output folders) is tested in
+``test_openpcdet_real.py`` on OpenPCDet's own code."""
 
 from __future__ import annotations
 
@@ -99,7 +100,7 @@ args = sys.argv[1:]
 with open(os.environ["FAKE_OPCD_LOG"], "a") as f:
     f.write(json.dumps({{"cwd": os.getcwd(), "argv": args, "pythonpath": os.environ.get("PYTHONPATH", "")}}) + "\n")
 fail = os.environ.get("FAKE_OPCD_FAIL", "")
-if args[0] == "-c":
+if args[0] == "-c" and "create_kitti_infos" in args[1]:
     script, cfg, root, cls, workers = args[1:6]
     assert "create_kitti_infos" in script and Path(cfg).is_file()
     root = Path(root)
@@ -116,12 +117,15 @@ if args[0] == "-c":
         pickle.dump(infos, open(root / f"kitti_infos_{{split}}.pkl", "wb"))
     pickle.dump({{cls: []}}, open(root / "kitti_dbinfos_train.pkl", "wb"))
     sys.exit(0)
+assert args[0] == "-c" and "runpy.run_path" in args[1]  # the adapter's boot, then the tool
+args = args[2:]
 p = argparse.ArgumentParser()
 for a in ("--cfg_file", "--ckpt", "--extra_tag", "--eval_tag"):
     p.add_argument(a, default="default" if a in ("--extra_tag", "--eval_tag") else None)
 for a in ("--batch_size", "--epochs", "--workers"):
     p.add_argument(a, type=int)
 p.add_argument("--fix_random_seed", action="store_true")
+p.add_argument("--merge_all_iters_to_one_epoch", action="store_true")
 a = p.parse_args(args[1:])
 assert Path.cwd().name == "tools" and (Path.cwd() / args[0]).is_file()
 cfg = yaml.safe_load(open(a.cfg_file))
@@ -239,18 +243,23 @@ def test_train_and_predict_through_fake_openpcdet(fake_opcd, scene, seeds, tmp_p
     assert cfg["DATA_CONFIG"]["POINT_CLOUD_RANGE"] == list(PAPER_RANGE)
     assert cfg["DATA_CONFIG"]["DATA_PATH"] == str(d.resolve())
     assert cfg["OPTIMIZATION"]["NUM_EPOCHS"] == 3
-    assert cfg["MODEL"]["POINT_HEAD"]["TARGET_CONFIG"]["BOX_CODER_CONFIG"]["mean_size"] == [[2.0, 1.0, 1.7]]
+    # PointRCNN keeps OpenPCDet's mean sizes, as the authors' configs do
+    assert cfg["MODEL"]["POINT_HEAD"]["TARGET_CONFIG"]["BOX_CODER_CONFIG"]["mean_size"] == \
+        [[3.9, 1.6, 1.56], [0.8, 0.6, 1.73], [1.76, 0.6, 1.73]]
+    assert cfg["DATA_CONFIG"]["DATA_PROCESSOR"][1]["NUM_POINTS"] == {"train": 12288, "test": 12288}
     gts = cfg["DATA_CONFIG"]["DATA_AUGMENTOR"]["AUG_CONFIG_LIST"][0]
-    assert gts["PREPARE"] == {"filter_by_min_points": ["Dynamic:5"]} and gts["SAMPLE_GROUPS"] == ["Dynamic:20"]
+    assert gts["PREPARE"] == {"filter_by_min_points": ["Dynamic:5"], "filter_by_difficulty": []}
+    assert gts["SAMPLE_GROUPS"] == ["Dynamic:40"]
     assert gts["USE_ROAD_PLANE"] is False  # the scene has no planes/
     # the command lines
     calls = _calls(log)
-    assert [c["argv"][0] for c in calls] == ["-c", "train.py"]
+    assert len(calls) == 2
+    assert "create_kitti_infos" in calls[0]["argv"][1] and calls[1]["argv"][2] == "train.py"
     tr = calls[1]
     assert Path(tr["cwd"]) == root / "tools" and tr["pythonpath"].split(os.pathsep)[0] == str(root)
     argv = tr["argv"]
     assert argv[argv.index("--epochs") + 1] == "3" and argv[argv.index("--batch_size") + 1] == "2"
-    assert "--fix_random_seed" in argv
+    assert "--fix_random_seed" in argv and "--merge_all_iters_to_one_epoch" in argv
     meta = json.loads((work / "openpcdet.json").read_text())
     assert meta["train_exit_code"] == 1  # the stock KITTI eval failing on 'Dynamic' is tolerated
 
@@ -266,7 +275,7 @@ def test_train_and_predict_through_fake_openpcdet(fake_opcd, scene, seeds, tmp_p
             np.testing.assert_allclose(lab.loc[0], [1.0, 1.7, 10.0 + k])
             assert lab.score[0] == pytest.approx(0.9)
     te = _calls(log)[-1]["argv"]
-    assert te[0] == "test.py" and te[te.index("--ckpt") + 1] == str(ckpt)
+    assert te[2] == "test.py" and te[te.index("--ckpt") + 1] == str(ckpt)
     pred_cfg = yaml.safe_load(Path(te[te.index("--cfg_file") + 1]).read_text()) if Path(
         te[te.index("--cfg_file") + 1]).exists() else None
     assert pred_cfg is None  # the prediction workspace is removed after success
@@ -282,6 +291,7 @@ def test_anchor_model_config(fake_opcd, scene, seeds, tmp_path):
     anchors = cfg["MODEL"]["DENSE_HEAD"]["ANCHOR_GENERATOR_CONFIG"]
     assert len(anchors) == 1 and anchors[0]["class_name"] == "Car"
     assert anchors[0]["anchor_sizes"] == [[2.0, 1.0, 1.7]] and anchors[0]["feature_map_stride"] == 2
+    assert anchors[0]["anchor_bottom_heights"] == [-1.6] and anchors[0]["matched_threshold"] == 0.5
     assert json.loads((tmp_path / "m" / "openpcdet.json").read_text())["train_exit_code"] == 0
 
 

@@ -183,3 +183,175 @@ def test_documented_create_kitti_infos(request, opcd, tmp_path, kind, fixture):
     inside = (np.abs(lx) < box[3] / 2 + 0.01) & (np.abs(ly) < box[4] / 2 + 0.01) & (np.abs(pts[:, 2]) <= box[5] / 2)
     assert abs(int(inside.sum()) - e["num_points_in_gt"]) <= 1  # float32 vs float64 on the boundary
     assert e["num_points_in_gt"] > 0
+
+
+# ----------------------------------------------------------------------------- the adapter
+# A fake interpreter for the two CUDA processes only: create_kitti_infos goes to the real
+# interpreter; for train.py / test.py it runs the adapter's boot code (the sparse-scan
+# sampling), the tool's own ``parse_config`` (taken from its source), OpenPCDet's
+# ``build_dataloader`` and one batch, then writes what the tool would (a checkpoint; a
+# result.pkl made by OpenPCDet's own ``generate_prediction_dicts`` from the GT boxes).
+FAKE = r'''#!{python}
+import ast, argparse, json, os, pickle, sys
+from pathlib import Path
+import numpy as np
+args = sys.argv[1:]
+if args[0] == "-c" and "create_kitti_infos" in args[1]:
+    os.execv({python!r}, [{python!r}, *args])
+from modest_bench.detectors.openpcdet import RUN_TOOL, SPARSE_SAMPLING
+assert args[0] == "-c" and args[1] == SPARSE_SAMPLING + RUN_TOOL
+tool, rest = args[2], args[3:]
+exec(SPARSE_SAMPLING, {{}})
+src = Path(tool).read_text()
+for line in ("output_dir = cfg.ROOT_DIR / 'output' / cfg.EXP_GROUP_PATH / cfg.TAG / args.extra_tag",
+             "ckpt_dir = output_dir / 'ckpt'" if tool == "train.py" else "eval_output_dir = output_dir / 'eval'"):
+    assert line in src, line
+import torch
+from pcdet.config import cfg, cfg_from_list, cfg_from_yaml_file
+from pcdet.datasets import build_dataloader
+fn = next(n for n in ast.parse(src).body if isinstance(n, ast.FunctionDef) and n.name == "parse_config")
+ns = {{"argparse": argparse, "Path": Path, "np": np, "cfg": cfg, "cfg_from_yaml_file": cfg_from_yaml_file,
+      "cfg_from_list": cfg_from_list}}
+exec(compile(ast.Module([fn], type_ignores=[]), tool, "exec"), ns)
+sys.argv = [tool, *rest]
+a, cfg = ns["parse_config"]()
+out = cfg.ROOT_DIR / "output" / cfg.EXP_GROUP_PATH / cfg.TAG / a.extra_tag
+train = tool == "train.py"
+epochs = (a.epochs or cfg.OPTIMIZATION.NUM_EPOCHS) if train else 0
+ds, loader, _ = build_dataloader(dataset_cfg=cfg.DATA_CONFIG, class_names=cfg.CLASS_NAMES,
+                                 batch_size=a.batch_size or cfg.OPTIMIZATION.BATCH_SIZE_PER_GPU, dist=False,
+                                 workers=0, training=train, total_epochs=epochs,
+                                 merge_all_iters_to_one_epoch=train and a.merge_all_iters_to_one_epoch)
+batch = next(iter(loader))
+rec = {{"tool": tool, "argv": rest, "out": str(out), "epochs": epochs, "tag": a.extra_tag,
+       "points_per_sample": np.bincount(batch["points"][:, 0].astype(int)).tolist(),
+       "gt_boxes": list(batch["gt_boxes"].shape) if "gt_boxes" in batch else None, "samples": len(ds),
+       "cfg": json.loads(json.dumps(cfg, default=str))}}
+with open(os.environ["FAKE_OPCD_LOG"], "a") as f:
+    f.write(json.dumps(rec) + "\n")
+if train:
+    ck = out / "ckpt" / ("checkpoint_epoch_%d.pth" % epochs)
+    ck.parent.mkdir(parents=True, exist_ok=True)
+    ck.write_bytes(b"weights of the CUDA run")
+    sys.exit(0)
+from pcdet.utils import box_utils, object3d_kitti
+annos = []
+for info in ds.kitti_infos:
+    fid = info["point_cloud"]["lidar_idx"]
+    calib = ds.get_calib(fid)
+    objs = object3d_kitti.get_objects_from_label(Path(os.environ["FAKE_OPCD_GT"]) / (fid + ".txt"))
+    cam = np.array([[*o.loc, o.l, o.h, o.w, o.ry] for o in objs], np.float32).reshape(-1, 7)
+    boxes = box_utils.boxes3d_kitti_camera_to_lidar(cam, calib)
+    n = len(boxes)
+    pred = [{{"pred_boxes": torch.from_numpy(boxes), "pred_scores": torch.linspace(0.9, 0.5, n),
+             "pred_labels": torch.ones(n, dtype=torch.long)}}]
+    bd = {{"frame_id": [fid], "calib": [calib], "image_shape": torch.from_numpy(info["image"]["image_shape"][None])}}
+    annos += ds.generate_prediction_dicts(bd, pred, cfg.CLASS_NAMES)
+nums = __import__("re").findall(r"\d+", a.ckpt)
+res = out / "eval" / ("epoch_%s" % nums[-1]) / cfg.DATA_CONFIG.DATA_SPLIT["test"] / a.eval_tag
+res.mkdir(parents=True, exist_ok=True)
+pickle.dump(annos, open(res / "result.pkl", "wb"))
+'''
+
+
+@pytest.fixture()
+def small_world(tiny_lyft_data, tmp_path):
+    """tiny Lyft seen as selftrain sees it (6 train, 4 test frames) and seed-like labels:
+    GT boxes as type Dynamic with an all-zero 2D box, one frame without any."""
+    from modest_bench.selftrain import _data_view
+
+    ds = Dataset(tiny_lyft_data)
+    train, test = ds.split("train")[:6], ds.split("test")[:4]
+    data = _data_view(ds, tmp_path / "data", train, test)
+    seeds = tmp_path / "seeds"
+    for k, f in enumerate(train):
+        lab = ds.labels(f)
+        write_labels(seeds / f"{f}.txt", Labels.from_boxes(lab.loc, lab.dims, lab.ry) if k != 2 else Labels.empty())
+    return data, seeds, train, test
+
+
+def test_adapter_pre_training_path_on_real_openpcdet(opcd, small_world, tmp_path, monkeypatch, in_process):
+    from modest_bench.detectors.base import get_detector
+    from modest_bench.detectors.openpcdet import AUTHORS, output_dir
+
+    data, seeds, train, test = small_world
+    root = opcd["upstream"]
+    py = tmp_path / "fake_python"
+    py.write_text(FAKE.format(python=sys.executable))
+    py.chmod(0o755)
+    log = tmp_path / "calls.jsonl"
+    monkeypatch.setenv("FAKE_OPCD_LOG", str(log))
+    monkeypatch.setenv("FAKE_OPCD_GT", str(data / "training" / "label_2"))
+    monkeypatch.setenv("PYTHONPATH", str(opcd["shims"]))
+    det = get_detector("openpcdet", openpcdet_root=str(root), python=str(py), workers=0)
+    work = tmp_path / "model"
+    ckpt = det.train(data, "train", seeds, work, seed=1)
+    assert ckpt.name == "checkpoint_epoch_60.pth" and ckpt.read_bytes() == b"weights of the CUDA run"
+    rec = json.loads(log.read_text().splitlines()[0])
+    # train.py's own parser read what the adapter meant, and the outputs are where the adapter looks
+    cfg_file = work.resolve() / "opcd_cfg" / "pointrcnn_modest.yaml"
+    assert Path(rec["out"]) == output_dir(root, cfg_file, rec["tag"])
+    assert rec["epochs"] == AUTHORS["lyft"]["epochs"] and "--merge_all_iters_to_one_epoch" in rec["argv"]
+    # the authors' point count, reached on scans sparser than half of it
+    assert rec["points_per_sample"] == [12288, 12288]
+    assert rec["samples"] == len(train) * 60  # merge_all_iters_to_one_epoch
+    dc = rec["cfg"]["DATA_CONFIG"]
+    assert dc["DATA_PATH"] == str((work / "opcd_data").resolve())
+    infos = pickle.loads((work / "opcd_data" / "kitti_infos_train.pkl").read_bytes())
+    assert [i["point_cloud"]["lidar_idx"] for i in infos] == train
+    assert list(infos[2]["annos"]["name"]) == ["DontCare"]  # the frame without seeds
+    db = pickle.loads((work / "opcd_data" / "kitti_dbinfos_train.pkl").read_bytes())
+    n_seed = sum(len(read_labels(seeds / f"{f}.txt")) for f in train)
+    assert list(db) == ["Dynamic"] and len(db["Dynamic"]) == n_seed
+
+    out = tmp_path / "pred"
+    det.predict(data, "test", ckpt, out)
+    rec = json.loads(log.read_text().splitlines()[1])
+    assert rec["tool"] == "test.py" and rec["points_per_sample"] == [12288, 12288]
+    ds = Dataset(data)
+    for k, f in enumerate(test):
+        pred, gt = read_labels(out / f"{f}.txt", require_score=True), ds.labels(f)
+        # OpenPCDet's own prediction dicts, read back by the adapter, are the GT boxes
+        np.testing.assert_allclose(pred.loc, gt.loc, atol=1e-4)
+        np.testing.assert_allclose(pred.dims, gt.dims, atol=1e-5)
+        assert set(pred.type) <= {"Dynamic"}
+
+
+def test_getitem_train_and_test_mode_and_sparse_sampling(opcd, small_world, tmp_path, in_process):
+    """KittiDataset.__getitem__ on the adapter's folder and config: GT sampling with road
+    planes (one fit missing), augmentation, PointRCNN's sampling; upstream's own sampling
+    fails on these scans, the adapter's boot code makes it the fork's."""
+    from modest_bench.detectors.base import get_detector
+    from modest_bench.detectors.openpcdet import SPARSE_SAMPLING
+
+    data, seeds, train, test = small_world
+    small = _small_data(data, tmp_path / "planes_data", 6, no_plane=train[3:4])
+    root = in_process("upstream")
+    det = get_detector("openpcdet", openpcdet_root=str(root), python=sys.executable, workers=0)
+    os.environ["PYTHONPATH"] = str(opcd["shims"])
+    try:
+        prep = det.prepare_training(small, "train", seeds, tmp_path / "m")
+    finally:
+        del os.environ["PYTHONPATH"]
+    from pcdet.config import cfg, cfg_from_yaml_file
+    from pcdet.datasets.kitti.kitti_dataset import KittiDataset
+
+    cfg_from_yaml_file(str(prep["cfg"]), cfg)
+    gts = next(a for a in cfg.DATA_CONFIG.DATA_AUGMENTOR.AUG_CONFIG_LIST if a.NAME == "gt_sampling")
+    assert gts.USE_ROAD_PLANE is True  # every frame has a plane in the view
+    ds = KittiDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True, root_path=Path(cfg.DATA_CONFIG.DATA_PATH))
+    np.random.seed(0)
+    with pytest.raises(ValueError, match="larger sample than population"):
+        ds[0]  # upstream's sample_points on a sparse scan: the issue's crash
+    exec(SPARSE_SAMPLING, {})
+    ds = KittiDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=True, root_path=Path(cfg.DATA_CONFIG.DATA_PATH))
+    for k in range(len(ds)):  # GT sampling (road planes: frame 3's is its neighbour's), augmentation
+        item = ds[k]
+        assert item["points"].shape == (12288, 4) and item["gt_boxes"].shape[1] == 8
+    test_ds = KittiDataset(cfg.DATA_CONFIG, cfg.CLASS_NAMES, training=False, root_path=Path(cfg.DATA_CONFIG.DATA_PATH))
+    item = test_ds[0]
+    assert item["points"].shape == (12288, 4) and item["frame_id"] == train[0]
+    ours = labels_to_lidar(read_labels(seeds / f"{train[0]}.txt"), Dataset(data).calib(train[0]))
+    assert len(item["gt_boxes"]) > 0  # boxes outside the range are dropped, the others are ours
+    gap = np.linalg.norm(item["gt_boxes"][:, None, :3] - ours[None, :, :3], axis=2).min(axis=1)
+    assert gap.max() < 1e-4

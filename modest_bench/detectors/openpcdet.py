@@ -1,42 +1,46 @@
 """``openpcdet``: train and run an OpenPCDet model (PointRCNN by default, as in the paper)
-on our converted data and any label folder.
+on our converted data and any label folder, with the MODEST authors' settings.
 
 What it does, per call (``OPCD`` = ``openpcdet_root``, a checkout with ``tools/train.py``):
 
-1. lays out a KITTI-style dataset under the work folder: ``ImageSets/{train,val,test}.txt``,
-   ``training/{velodyne,calib,image_2[,planes]}`` as symlinks into ``DATA/training``, and
-   ``training/label_2`` written from the given labels (type set to ``class_name``; the 2D
-   box projected from the 3D box when it is all zero, because OpenPCDet derives a
-   difficulty from its height; a frame without boxes gets KITTI's ``DontCare`` line, since
-   OpenPCDet's info builder cannot read an empty label file);
+1. lays out the OpenPCDet view of DATA under the work folder
+   (:mod:`modest_bench.converters.openpcdet_view`: ImageSets, links into
+   ``DATA/training``, ``testing/``, a road plane for every frame) with ``label_2`` written
+   from the given labels (type set to ``class_name``; the 2D box projected from the 3D box
+   when it is all zero, because OpenPCDet derives a difficulty from its height; a frame
+   without boxes gets KITTI's ``DontCare`` line, since upstream's info builder cannot read
+   an empty label file);
 2. builds the infos and the GT database with OpenPCDet's own ``create_kitti_infos``
-   (``python -c "...create_kitti_infos(...)"``, with our folder as data and save path, and
-   ``class_names=[class_name]``, instead of ``-m ... create_kitti_infos CFG``, which writes
-   into ``OPCD/data/kitti``);
+   (called as a function with our folder as data and save path and
+   ``class_names=[class_name]``; ``python -m ... create_kitti_infos CFG`` would write into
+   ``OPCD/data/kitti``);
 3. writes a model config: ``OPCD/tools/cfgs/kitti_models/<model>.yaml`` resolved with
-   OpenPCDet's ``_BASE_CONFIG_`` rule, then single class, ``DATA_PATH``, the paper's
-   ``POINT_CLOUD_RANGE`` [0, -40, -3, 90.4, 40, 1], ``NUM_EPOCHS`` (60), GT sampling for the
-   class, and for anchor heads one anchor of l w h 2.0 1.0 1.7 m (PointRCNN: the same as
-   its box coder's mean size);
-4. runs ``python train.py --cfg_file CFG --batch_size B --epochs E --workers W
-   --extra_tag TAG --fix_random_seed`` in ``OPCD/tools`` and keeps
-   ``OPCD/output/<cfg dirs>/<cfg stem>/TAG/ckpt/checkpoint_epoch_E.pth`` (copied into the
-   work folder);
-5. predicts with ``python test.py --cfg_file CFG --ckpt CKPT --batch_size B --workers W
-   --extra_tag TAG`` and reads ``.../TAG/eval/epoch_N/val/default/result.pkl`` with the
-   evaluator's restricted unpickler.
+   OpenPCDet's ``_BASE_CONFIG_`` rule, then what the authors' fork changes in it for
+   Lyft / nuScenes (``AUTHORS``: single class, ``POINT_CLOUD_RANGE`` [0, -40, -3, 90.4,
+   40, 1], epochs 60 / 80, 12,288 / 6,144 sampled points, 40 GT samples, no difficulty
+   filter; PointRCNN keeps OpenPCDet's mean sizes as theirs does; anchor heads get their
+   Dynamic anchor); road-plane GT sampling only when every frame has a plane;
+4. runs ``train.py --cfg_file CFG [--batch_size B] --epochs E --workers W --extra_tag TAG
+   --fix_random_seed --merge_all_iters_to_one_epoch`` in ``OPCD/tools`` (as the authors'
+   scripts do) through ``python -c BOOT``: ``BOOT`` makes ``sample_points`` repeat a scan
+   that holds fewer points than asked for, as the authors' fork does, then runs the tool
+   unchanged; keeps ``OPCD/output/<cfg dirs>/<cfg stem>/TAG/ckpt/checkpoint_epoch_E.pth``
+   (copied into the work folder);
+5. predicts with ``test.py --cfg_file CFG --ckpt CKPT [--batch_size B] --workers W
+   --extra_tag TAG`` (same boot) and reads ``.../TAG/eval/epoch_N/val/default/result.pkl``
+   with the evaluator's restricted unpickler.
 
 Stock OpenPCDet's KITTI evaluation (run at the end of ``train.py`` and ``test.py``) knows
 only the KITTI class names and fails on ``Dynamic`` *after* the checkpoint / ``result.pkl``
 are written; the adapter therefore judges a run by those files (the exit code and log are
 kept in ``opcd_train.log`` / ``opcd_test.log``). ``class_name="Car"`` avoids that.
 OpenPCDet seeds itself (``--fix_random_seed`` = 666); our ``seed`` is recorded only.
-It needs CUDA; the tests drive it with a fake executable that honours these commands.
+Training needs CUDA; the tests run everything before it on OpenPCDet's own code.
 
 Real use::
 
     modest-bench selftrain --data DATA --seeds SEEDS --work WORK --detector openpcdet \\
-        --openpcdet-root ~/OpenPCDet -o model=pointrcnn -o epochs=60 -o batch_size=4
+        --openpcdet-root ~/OpenPCDet [-o epochs=60 -o batch_size=8]
 """
 
 from __future__ import annotations
@@ -62,19 +66,65 @@ from ..kitti import read_labels
 from .base import write_prediction_dir
 
 PAPER_RANGE = (0.0, -40.0, -3.0, 90.4, 40.0, 1.0)
-DONTCARE = "DontCare -1 -1 -10 0 0 1 1 -1 -1 -1 -1000 -1000 -1000 -10\n"
 
+#: what the authors' fork trains PointRCNN with (downstream/OpenPCDet/tools/cfgs/
+#: {lyft,nuscenes_boston}_models/pointrcnn_dynamic_obj.yaml), by DATA's source; the rest
+#: of their config is OpenPCDet's kitti_models/pointrcnn.yaml
+AUTHORS = {
+    "lyft": {"epochs": 60, "num_points": 12288, "min_points": ["Dynamic:5"]},
+    # their nuScenes filter names classes their labels do not have: it filters nothing
+    "nuscenes": {"epochs": 80, "num_points": 6144, "min_points": ["Car:5", "Pedestrian:5"]},
+}
+AUTHORS_SAMPLE_GROUP = 40
+#: the authors' single anchor for anchor heads (lyft_models/{pointpillar,second}_dynamic_obj.yaml)
+AUTHORS_ANCHOR = {"anchor_sizes": [[2.0, 1.0, 1.7]], "anchor_bottom_heights": [-1.6],
+                  "matched_threshold": 0.5, "unmatched_threshold": 0.35}
+
+# OpenPCDet's kitti_dataset.py imports ``Path`` only under ``if __name__ == '__main__'``
+# and create_groundtruth_database uses it, so a caller of create_kitti_infos provides it
 INFO_SCRIPT = """\
 import sys
 from pathlib import Path
 import yaml
 from easydict import EasyDict
-from pcdet.datasets.kitti.kitti_dataset import create_kitti_infos
+import pcdet.datasets.kitti.kitti_dataset as kitti_dataset
+kitti_dataset.Path = Path
 cfg = EasyDict(yaml.safe_load(open(sys.argv[1])))
 root = Path(sys.argv[2])
-create_kitti_infos(dataset_cfg=cfg, class_names=[sys.argv[3]], data_path=root, save_path=root,
-                   workers=int(sys.argv[4]))
+kitti_dataset.create_kitti_infos(dataset_cfg=cfg, class_names=[sys.argv[3]], data_path=root, save_path=root,
+                                 workers=int(sys.argv[4]))
 """
+
+# Upstream's sample_points draws the missing points without replacement from the scan,
+# so it fails when a scan holds fewer than half of NUM_POINTS (sparse scans in the
+# camera view); the authors' fork repeats the whole scan until enough. Prepended to
+# train.py / test.py, before any dataset is built (dataloader workers fork after it).
+SPARSE_SAMPLING = """\
+import functools
+import numpy as np
+from pcdet.datasets.processor.data_processor import DataProcessor
+_own_sample_points = DataProcessor.sample_points
+def _sample_points(self, data_dict=None, config=None):
+    if data_dict is None:
+        return functools.partial(_sample_points, self, config=config)
+    n, points = config.NUM_POINTS[self.mode], data_dict['points']
+    if n == -1 or n <= len(points) or len(points) == 0:
+        return _own_sample_points(self, data_dict=data_dict, config=config)
+    choice = np.arange(len(points))
+    while len(choice) < n:
+        extra = np.random.choice(len(points), min(len(points), n - len(choice)), replace=False)
+        choice = np.concatenate((choice, extra))
+    np.random.shuffle(choice)
+    data_dict['points'] = points[choice]
+    return data_dict
+DataProcessor.sample_points = _sample_points
+"""
+RUN_TOOL = """\
+import runpy, sys
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name='__main__')
+"""
+BOOT = SPARSE_SAMPLING + RUN_TOOL
 
 
 def _yaml():
@@ -136,9 +186,17 @@ class OpenPCDetDetector:
         or a path to a ``.yaml``.
     python : str
         Interpreter that has ``pcdet`` installed (default: this one).
-    epochs, batch_size, workers : int
+    epochs : int or None
+        None: the authors' (60 Lyft, 80 nuScenes).
+    batch_size : int or None
+        ``train.py --batch_size`` (all GPUs together); None: the config's ``BATCH_SIZE_PER_GPU`` (2).
+    num_points : int or None
+        PointRCNN's ``sample_points``; None: the authors' (12,288 Lyft, 6,144 nuScenes).
+    sample_group : int
+        GT-sampling objects per scene (the authors': 40).
+    workers : int
     point_cloud_range : 6 floats
-    anchor_size : 3 floats, l w h metres
+    anchor_size : 3 floats, l w h metres (anchor heads only; the authors' 2.0 1.0 1.7)
     class_name : str
     train_args, test_args : str
         Extra arguments for ``train.py`` / ``test.py`` (split like a shell would).
@@ -149,7 +207,8 @@ class OpenPCDetDetector:
     name = "openpcdet"
 
     def __init__(self, openpcdet_root: str | None = None, model: str = "pointrcnn", python: str | None = None,
-                 epochs: int = 60, batch_size: int = 4, workers: int = 4, point_cloud_range=PAPER_RANGE,
+                 epochs: int | None = None, batch_size: int | None = None, num_points: int | None = None,
+                 sample_group: int = AUTHORS_SAMPLE_GROUP, workers: int = 4, point_cloud_range=PAPER_RANGE,
                  anchor_size=(2.0, 1.0, 1.7), class_name: str = "Dynamic", train_args: str = "",
                  test_args: str = "", timeout: float | None = None):
         root = openpcdet_root or os.environ.get("OPENPCDET_ROOT")
@@ -166,10 +225,13 @@ class OpenPCDetDetector:
         if not self.model_cfg.is_file():
             raise ConfigError(f"The 'model' parameter of the openpcdet detector must name a config. "
                               f"{self.model_cfg} does not exist.")
-        for name, v in (("epochs", epochs), ("batch_size", batch_size), ("workers", workers)):
-            if not (isinstance(v, int) and v >= (0 if name == "workers" else 1)):
-                raise ConfigError(f"The '{name}' parameter of the openpcdet detector must be a positive int. "
-                                  f"Got {v!r} instead.")
+        for name, v, low, optional in (("epochs", epochs, 1, True), ("batch_size", batch_size, 1, True),
+                                       ("num_points", num_points, 1, True), ("sample_group", sample_group, 0, False),
+                                       ("workers", workers, 0, False)):
+            if (v is None and optional) or (isinstance(v, int) and not isinstance(v, bool) and v >= low):
+                continue
+            raise ConfigError(f"The '{name}' parameter of the openpcdet detector must be an int >= {low}"
+                              + (" or None" if optional else "") + f". Got {v!r} instead.")
         try:
             pcr = [float(v) for v in point_cloud_range]
             anchor = [float(v) for v in anchor_size]
@@ -185,40 +247,40 @@ class OpenPCDetDetector:
             raise ConfigError(f"The 'class_name' parameter of the openpcdet detector must be a word. "
                               f"Got {class_name!r} instead.")
         self.python = python or sys.executable
-        self.epochs, self.batch_size, self.workers = epochs, batch_size, workers
+        self.epochs, self.batch_size, self.num_points, self.workers = epochs, batch_size, num_points, workers
+        self.sample_group = sample_group
         self.pcr, self.anchor, self.class_name = pcr, anchor, class_name
         self.train_args, self.test_args, self.timeout = str(train_args), str(test_args), timeout
 
     def config(self) -> dict:
         return {"openpcdet_root": str(self.root), "model": str(self.model_cfg), "epochs": self.epochs,
-                "batch_size": self.batch_size, "point_cloud_range": self.pcr, "anchor_size": self.anchor,
-                "class_name": self.class_name, "train_args": self.train_args, "test_args": self.test_args}
+                "batch_size": self.batch_size, "num_points": self.num_points, "sample_group": self.sample_group,
+                "point_cloud_range": self.pcr, "anchor_size": self.anchor, "class_name": self.class_name,
+                "train_args": self.train_args, "test_args": self.test_args}
+
+    def authors(self, ds: Dataset) -> dict:
+        """The authors' settings for DATA's source (Lyft's for any other source)."""
+        return AUTHORS.get(str(ds.meta.get("source", "lyft")), AUTHORS["lyft"])
+
+    def resolved_epochs(self, ds: Dataset) -> int:
+        return self.epochs if self.epochs is not None else self.authors(ds)["epochs"]
 
     # ------------------------------------------------------------------ layout
     def layout(self, ds: Dataset, dest: Path, train_frames, val_frames, labels_dir: Path | None) -> Path:
-        """Write the KITTI-style folder ``dest`` (see the module docstring). Labels for
-        ``train_frames`` come from ``labels_dir``; with ``labels_dir=None`` every frame gets
-        only a DontCare line (prediction: no label of ours reaches OpenPCDet)."""
+        """Write the KITTI-style folder ``dest``: the OpenPCDet view of DATA
+        (:func:`modest_bench.converters.openpcdet_view.write_view`) with ``label_2`` from
+        ``labels_dir`` for ``train_frames``; with ``labels_dir=None`` every frame gets only
+        a DontCare line (prediction: no label of ours reaches OpenPCDet)."""
+        from ..converters.openpcdet_view import write_view
+
+        for kind in ("velodyne", "calib", "image_2"):
+            if not (ds.root / "training" / kind).is_dir():
+                raise ContractError(f"{kind}/ is missing (OpenPCDet's KITTI loader reads it)", ds.root / "training" / kind)
         if dest.exists():
             shutil.rmtree(dest)
-        (dest / "training").mkdir(parents=True)
-        for kind in ("velodyne", "calib", "image_2", "planes"):
-            src = ds.root / "training" / kind
-            if src.is_dir():
-                os.symlink(src.resolve(), dest / "training" / kind, target_is_directory=True)
-            elif kind != "planes":
-                raise ContractError(f"{kind}/ is missing (OpenPCDet's KITTI loader reads it)", src)
-        write_text(dest / "ImageSets" / "train.txt", "".join(f + "\n" for f in train_frames))
-        write_text(dest / "ImageSets" / "val.txt", "".join(f + "\n" for f in val_frames))
-        write_text(dest / "ImageSets" / "test.txt", "")  # create_kitti_infos reads it; no testing/ split
-        lab_dir = dest / "training" / "label_2"
-        lab_dir.mkdir()
         labelled = set(train_frames) if labels_dir is not None else set()
-        for f in dict.fromkeys(list(train_frames) + list(val_frames)):
-            text = DONTCARE
-            if f in labelled:
-                text = self._label_text(ds, f, labels_dir) or DONTCARE
-            (lab_dir / f"{f}.txt").write_text(text)
+        write_view(ds.root, {"train": list(train_frames), "val": list(val_frames), "test": []}, dest,
+                   label_text=lambda f: self._label_text(ds, f, labels_dir) if f in labelled else "")
         return dest
 
     def _label_text(self, ds: Dataset, fid: str, labels_dir: Path) -> str:
@@ -238,34 +300,36 @@ class OpenPCDetDetector:
         return "".join(line + "\n" for line in lab.to_lines())
 
     # ------------------------------------------------------------------ config
-    def write_config(self, path: Path, data_path: Path, use_planes: bool) -> Path:
+    def write_config(self, path: Path, data_path: Path, use_planes: bool, ds: Dataset | None = None) -> Path:
+        """The model config: OpenPCDet's ``kitti_models/<model>.yaml`` (``_BASE_CONFIG_``
+        resolved) with what the authors changed for Dynamic objects on Lyft / nuScenes."""
         yaml = _yaml()
+        authors = self.authors(ds) if ds is not None else AUTHORS["lyft"]
         cfg = merge_config({}, yaml.safe_load(self.model_cfg.read_text()) or {}, self.tools)
         cls = self.class_name
         cfg["CLASS_NAMES"] = [cls]
         dc = cfg.setdefault("DATA_CONFIG", {})
+        dc.pop("CONSTANT_REFLEX", None)  # the fork's KITTI-only intensity override; not in their Lyft config
         dc["DATA_PATH"] = str(data_path.resolve())
         dc["POINT_CLOUD_RANGE"] = list(self.pcr)
         for aug in dc.get("DATA_AUGMENTOR", {}).get("AUG_CONFIG_LIST", []) or []:
             if aug.get("NAME") == "gt_sampling":
                 aug["USE_ROAD_PLANE"] = bool(use_planes) and bool(aug.get("USE_ROAD_PLANE", False))
-                prep = aug.setdefault("PREPARE", {})
-                prep["filter_by_min_points"] = [f"{cls}:5"]
-                # our labels carry no KITTI difficulty; keep every box
-                prep.pop("filter_by_difficulty", None)
-                groups = aug.get("SAMPLE_GROUPS") or [f"{cls}:15"]
-                aug["SAMPLE_GROUPS"] = [f"{cls}:{str(groups[0]).split(':')[-1]}"]
-        cfg.setdefault("OPTIMIZATION", {})["NUM_EPOCHS"] = self.epochs
+                aug["PREPARE"] = {"filter_by_min_points": [m.replace("Dynamic", cls) for m in authors["min_points"]],
+                                  "filter_by_difficulty": []}  # our labels carry no KITTI difficulty
+                aug["SAMPLE_GROUPS"] = [f"{cls}:{self.sample_group}"]
+        for proc in dc.get("DATA_PROCESSOR", []) or []:
+            if proc.get("NAME") == "sample_points":
+                n = self.num_points if self.num_points is not None else authors["num_points"]
+                proc["NUM_POINTS"] = {"train": n, "test": n}
+        cfg.setdefault("OPTIMIZATION", {})["NUM_EPOCHS"] = self.epochs if self.epochs is not None else authors["epochs"]
         model = cfg.get("MODEL", {})
         head = model.get("DENSE_HEAD") or {}
         if head.get("ANCHOR_GENERATOR_CONFIG"):
             first = copy.deepcopy(head["ANCHOR_GENERATOR_CONFIG"][0])
+            first.update(copy.deepcopy(AUTHORS_ANCHOR))
             first.update({"class_name": cls, "anchor_sizes": [list(self.anchor)]})
             head["ANCHOR_GENERATOR_CONFIG"] = [first]
-        for part in ("POINT_HEAD", "DENSE_HEAD"):
-            coder = ((model.get(part) or {}).get("TARGET_CONFIG") or {}).get("BOX_CODER_CONFIG") or {}
-            if "mean_size" in coder:
-                coder["mean_size"] = [list(self.anchor)]
         with atomic_path(path, suffix=".yaml") as tmp:
             tmp.write_text("# written by modest-bench (detectors/openpcdet.py)\n" + yaml.safe_dump(cfg, sort_keys=False))
         return path
@@ -275,7 +339,8 @@ class OpenPCDetDetector:
         env = dict(os.environ)
         env["PYTHONPATH"] = str(self.root) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         with open(log, "a") as f:
-            f.write(f"$ (cd {self.tools}) {' '.join(map(str, args))}\n")
+            shown = ["<modest-bench boot: sparse-scan sampling, then run>" if a == BOOT else str(a) for a in args]
+            f.write(f"$ (cd {self.tools}) {' '.join(shown)}\n")
             f.flush()
             try:
                 rc = subprocess.run([str(a) for a in args], cwd=self.tools, env=env, stdout=f,
@@ -291,13 +356,18 @@ class OpenPCDetDetector:
         dataset_cfg = self.tools / "cfgs" / "dataset_configs" / "kitti_dataset.yaml"
         rc = self._run([self.python, "-c", INFO_SCRIPT, dataset_cfg, dest, self.class_name, max(1, self.workers)],
                        log, "create_kitti_infos")
-        missing = [n for n in ("kitti_infos_train.pkl", "kitti_infos_val.pkl") if not (dest / n).is_file()]
+        missing = [n for n in ("kitti_infos_train.pkl", "kitti_infos_val.pkl", "kitti_dbinfos_train.pkl")
+                   if not (dest / n).is_file()]
         if rc != 0 or missing:
             raise WorkError(f"OpenPCDet create_kitti_infos failed (exit code {rc}"
                             + (f", missing {missing[0]}" if missing else "") + f"; log: {log})")
 
-    def train(self, data, split: str, labels_dir, workdir, seed: int = 0) -> Path:
-        """Returns ``workdir/checkpoint_epoch_E.pth`` (beside it: ``openpcdet.json``, the config)."""
+    def _batch_args(self) -> list:
+        return ["--batch_size", self.batch_size] if self.batch_size is not None else []
+
+    def prepare_training(self, data, split: str, labels_dir, workdir) -> dict:
+        """Everything before ``train.py``: layout, infos + GT database, config. Returns
+        ``{"dataset", "data", "cfg", "tag", "epochs", "argv"}`` (``argv``: train.py's arguments)."""
         ds = Dataset(data)
         frames = ds.split(split)
         labels_dir = Path(labels_dir)
@@ -311,25 +381,33 @@ class OpenPCDetDetector:
         log = workdir / "opcd_train.log"
         log.write_text("")
         self._infos(dest, log)
+        from ..converters.openpcdet_view import planes_complete
+
         cfg = self.write_config(workdir / "opcd_cfg" / f"{self.model_cfg.stem}_modest.yaml", dest,
-                                use_planes=(ds.root / "training" / "planes").is_dir())
-        tag = _tag(workdir)
-        out = output_dir(self.root, cfg, tag)
-        want = out / "ckpt" / f"checkpoint_epoch_{self.epochs}.pth"
+                                use_planes=planes_complete(dest), ds=ds)
+        tag, epochs = _tag(workdir), self.resolved_epochs(ds)
+        argv = ["train.py", "--cfg_file", cfg, *self._batch_args(), "--epochs", epochs, "--workers", self.workers,
+                "--extra_tag", tag, "--fix_random_seed", "--merge_all_iters_to_one_epoch", *self.train_args.split()]
+        return {"dataset": ds, "data": dest, "cfg": cfg, "tag": tag, "epochs": epochs, "argv": argv, "log": log}
+
+    def train(self, data, split: str, labels_dir, workdir, seed: int = 0) -> Path:
+        """Returns ``workdir/checkpoint_epoch_E.pth`` (beside it: ``openpcdet.json``, the config)."""
+        workdir = Path(workdir).resolve()
+        prep = self.prepare_training(data, split, labels_dir, workdir)
+        out = output_dir(self.root, prep["cfg"], prep["tag"])
+        want = out / "ckpt" / f"checkpoint_epoch_{prep['epochs']}.pth"
         if want.exists():
             want.unlink()
         started = time.time()
-        rc = self._run([self.python, "train.py", "--cfg_file", cfg, "--batch_size", self.batch_size, "--epochs",
-                        self.epochs, "--workers", self.workers, "--extra_tag", tag, "--fix_random_seed",
-                        *self.train_args.split()], log, "train.py")
+        rc = self._run([self.python, "-c", BOOT, *prep["argv"]], prep["log"], "train.py")
         if not want.is_file() or want.stat().st_mtime < started - 1:
-            raise WorkError(f"OpenPCDet train.py (exit code {rc}) wrote no {want} (log: {log})")
+            raise WorkError(f"OpenPCDet train.py (exit code {rc}) wrote no {want} (log: {prep['log']})")
         ckpt = workdir / want.name
         with atomic_path(ckpt, suffix=".pth") as tmp:
             shutil.copyfile(want, tmp)
-        write_json(workdir / "openpcdet.json", {"cfg_file": str(cfg), "extra_tag": tag, "openpcdet_output": str(out),
-                                                "train_exit_code": rc, "seed_recorded": int(seed),
-                                                "config": self.config()})
+        write_json(workdir / "openpcdet.json", {"cfg_file": str(prep["cfg"]), "extra_tag": prep["tag"],
+                                                "openpcdet_output": str(out), "train_exit_code": rc,
+                                                "seed_recorded": int(seed), "config": self.config()})
         return ckpt
 
     def predict(self, data, split: str, checkpoint, out_dir) -> Path:
@@ -362,8 +440,8 @@ class OpenPCDetDetector:
         if result.exists():
             result.unlink()
         started = time.time()
-        rc = self._run([self.python, "test.py", "--cfg_file", cfg_file, "--ckpt", ckpt, "--batch_size",
-                        self.batch_size, "--workers", self.workers, "--extra_tag", tag, *self.test_args.split()],
+        rc = self._run([self.python, "-c", BOOT, "test.py", "--cfg_file", cfg_file, "--ckpt", ckpt,
+                        *self._batch_args(), "--workers", self.workers, "--extra_tag", tag, *self.test_args.split()],
                        log, "test.py")
         if not result.is_file() or result.stat().st_mtime < started - 1:
             raise WorkError(f"OpenPCDet test.py (exit code {rc}) wrote no {result} (log: {log})")
