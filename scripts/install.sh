@@ -7,3 +7,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 python -m pip install -q -e ".[all]"
 python -m pip install -q --no-deps -r requirements-sdk.txt
+# OpenPCDet's database sampler imports SharedArray (built from source); the tests that run
+# OpenPCDet stand it in where it did not build
+python -m pip install -q "SharedArray>=3.2" || echo "install.sh: SharedArray did not build; the OpenPCDet tests stand it in" >&2

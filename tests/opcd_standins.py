@@ -117,13 +117,28 @@ VoxelGeneratorV2 = VoxelGenerator
 }
 
 
+#: what OpenPCDet's Python needs installed (pyproject's openpcdet-test extra, and torch)
+NEEDS = ("torch", "yaml", "easydict", "skimage", "kornia", "pandas")
+
+
 def available() -> bool:
     return all((THIRDPARTY / name).is_file() for name, _ in SNAPSHOTS.values())
 
 
+def missing_packages() -> list:
+    import importlib.util
+
+    return [m for m in NEEDS if importlib.util.find_spec(m) is None]
+
+
 def shims(base: Path) -> Path:
+    import importlib.util
+
     out = Path(base) / "shims"
-    for rel, text in SHIMS.items():
+    extra = {}
+    if importlib.util.find_spec("SharedArray") is None:  # built from source; install.sh may have failed
+        extra["SharedArray.py"] = GENERIC
+    for rel, text in {**SHIMS, **extra}.items():
         (out / rel).parent.mkdir(parents=True, exist_ok=True)
         (out / rel).write_text(text)
     return out

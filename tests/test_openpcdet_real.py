@@ -32,7 +32,9 @@ from modest_bench.dataset import Dataset
 from modest_bench.geometry import labels_to_lidar
 from modest_bench.kitti import Labels, read_labels, write_labels
 
-pytestmark = pytest.mark.skipif(not standins.available(), reason="../shared/thirdparty is absent")
+pytestmark = [pytest.mark.skipif(not standins.available(), reason="../shared/thirdparty is absent"),
+              pytest.mark.skipif(bool(standins.missing_packages()),
+                                 reason=f"OpenPCDet's imports need {standins.missing_packages()} (scripts/install.sh)")]
 
 FORK_INFOS = ("import functools, runpy, yaml; yaml.load = functools.partial(yaml.load, Loader=yaml.SafeLoader); "
               "runpy.run_module('pcdet.datasets.kitti.kitti_dataset', run_name='__main__')")
@@ -355,3 +357,33 @@ def test_getitem_train_and_test_mode_and_sparse_sampling(opcd, small_world, tmp_
     assert len(item["gt_boxes"]) > 0  # boxes outside the range are dropped, the others are ours
     gap = np.linalg.norm(item["gt_boxes"][:, None, :3] - ours[None, :, :3], axis=2).min(axis=1)
     assert gap.max() < 1e-4
+
+
+@pytest.mark.parametrize("kind", ["upstream", "fork"])
+@pytest.mark.parametrize("fixture,authors", [("tiny_lyft_data", "lyft_models"),
+                                             ("tiny_nuscenes_data", "nuscenes_boston_models")])
+def test_default_config_is_the_authors(request, opcd, in_process, tmp_path, monkeypatch, kind, fixture, authors):
+    """The adapter's default PointRCNN config, read by OpenPCDet's cfg_from_yaml_file, equals
+    the authors' own config of the fork for that source, key by key, but for the data path."""
+    from easydict import EasyDict
+
+    from modest_bench.detectors.base import get_detector
+
+    data = request.getfixturevalue(fixture)
+    root = in_process(kind)
+    det = get_detector("openpcdet", openpcdet_root=str(root))
+    ours = det.write_config(tmp_path / "pointrcnn_modest.yaml", tmp_path / "d", use_planes=True, ds=Dataset(data))
+    from pcdet.config import cfg_from_yaml_file
+
+    theirs_file = opcd["fork"] / "tools" / "cfgs" / authors / "pointrcnn_dynamic_obj.yaml"
+    monkeypatch.chdir(opcd["fork"] / "tools")  # _BASE_CONFIG_ is relative to tools/
+    theirs = cfg_from_yaml_file(str(theirs_file), EasyDict())
+    monkeypatch.chdir(root / "tools")
+    mine = cfg_from_yaml_file(str(ours), EasyDict())
+    assert mine.DATA_CONFIG.pop("DATA_PATH") == str((tmp_path / "d").resolve())
+    theirs.DATA_CONFIG.pop("DATA_PATH")
+    theirs.DATA_CONFIG.pop("_BASE_CONFIG_")  # OpenPCDet keeps the key; ours is resolved already
+    flat = lambda d, p="": {k2: v2 for k, v in d.items() for k2, v2 in  # noqa: E731
+                            (flat(v, f"{p}{k}.").items() if isinstance(v, dict) else [(f"{p}{k}", v)])}
+    mine, theirs = flat(json.loads(json.dumps(mine))), flat(json.loads(json.dumps(theirs)))
+    assert {k: (mine.get(k), theirs.get(k)) for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k)} == {}
