@@ -145,6 +145,18 @@ def test_documented_create_kitti_infos(request, opcd, tmp_path, kind, fixture):
     empty, no_plane = ids[1:2], ids[2:3]
     small = _small_data(data, tmp_path / "DATA", 4, empty=empty, no_plane=no_plane)
     view = write_view(small)
+    # the failed fit got the plane of the nearest fitted frame of its sequence, in its own frame
+    from modest_bench.reference.ground import plane_from_camera
+
+    ds_small = Dataset(small)
+    filled = view / "training" / "planes" / f"{no_plane[0]}.txt"
+    assert filled.is_file() and not filled.is_symlink()
+    seq = ds_small.frames[no_plane[0]]["sequence"]
+    fitted = [f for f in ids[:4] if f not in no_plane and ds_small.frames[f]["sequence"] == seq]
+    near = min(fitted, key=lambda f: abs(ds_small.frames[f]["timestamp"] - ds_small.frames[no_plane[0]]["timestamp"]))
+    mine = [float(v) for v in filled.read_text().splitlines()[3].split()]  # OpenPCDet reads line 4
+    np.testing.assert_allclose(plane_from_camera(mine, ds_small.calib(no_plane[0])),
+                               plane_from_camera(ds_small.plane(near), ds_small.calib(near)), atol=1e-9)
     root = opcd[kind]
     _link_data_kitti(root, view)
     r = subprocess.run(_infos_command(kind), cwd=root, env=_env(opcd, root), capture_output=True, text=True)
