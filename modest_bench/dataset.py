@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ContractError
-from .io_utils import read_jsonl
+from .io_utils import read_jsonl, read_text
 from .kitti import GT_CLASSES, Calib, Labels, check_frame_id, read_calib, read_labels, read_pose, read_velodyne
 
 SPLITS = ("train", "test", "val")
@@ -44,7 +44,7 @@ class Dataset:
     @cached_property
     def meta(self) -> dict:
         try:
-            return json.loads((self.root / "meta.json").read_text())
+            return json.loads(read_text(self.root / "meta.json"))
         except json.JSONDecodeError as e:
             raise ContractError(f"not valid JSON ({e.msg})", self.root / "meta.json") from None
 
@@ -54,13 +54,18 @@ class Dataset:
         path = self.root / "frames.jsonl"
         if not path.is_file():
             raise ContractError("frames.jsonl is missing", path)
-        return {r["id"]: r for r in read_jsonl(path)}
+        out = {}
+        for line, r in read_jsonl(path, with_lines=True):
+            if not isinstance(r, dict) or not isinstance(r.get("id"), str):
+                raise ContractError("a row must be an object with a string 'id'", path, line)
+            out[r["id"]] = r
+        return out
 
     def split(self, name: str) -> list[str]:
         path = self.root / "ImageSets" / f"{name}.txt"
         if not path.is_file():
             raise ContractError(f"split '{name}' is missing", path)
-        ids = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+        ids = [line.strip() for line in read_text(path, "frame list").splitlines() if line.strip()]
         for i, fid in enumerate(ids, 1):
             if not fid.replace("_", "").replace("-", "").isalnum():
                 raise ContractError(f"bad frame id {fid!r}", path, i)
@@ -72,8 +77,15 @@ class Dataset:
         path = self.root / "traversals.jsonl"
         if not path.is_file():
             raise ContractError("traversals.jsonl is missing", path)
-        return {r["frame"]: [Traversal(t["sequence"], tuple(t["frames"])) for t in r["traversals"]]
-                for r in read_jsonl(path)}
+        out = {}
+        for line, r in read_jsonl(path, with_lines=True):
+            try:
+                out[r["frame"]] = [Traversal(str(t["sequence"]), tuple(str(f) for f in t["frames"]))
+                                   for t in r["traversals"]]
+            except (KeyError, TypeError) as e:
+                raise ContractError("a row needs 'frame' and 'traversals' (a list of {sequence, "
+                                    f"frames}}) ({type(e).__name__}: {e})", path, line) from None
+        return out
 
     # --- per-frame files
     def path(self, kind: str, frame_id: str, ext: str = ".txt") -> Path:
@@ -106,8 +118,11 @@ class Dataset:
         p = self.path("planes", frame_id)
         if not p.is_file():
             return None
-        lines = [ln for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
-        vals = [float(v) for v in lines[-1].split()] if lines else []
+        lines = [ln for ln in read_text(p, "plane file").splitlines() if ln.strip() and not ln.startswith("#")]
+        try:
+            vals = [float(v) for v in lines[-1].split()] if lines else []
+        except ValueError:
+            raise ContractError("plane has a non-number", p) from None
         if len(vals) != 4:
             raise ContractError("plane needs 4 numbers", p)
         return np.array(vals)

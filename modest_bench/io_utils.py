@@ -1,5 +1,11 @@
 """Atomic writes: write to a temporary file beside the target, then rename, so a killed
-run never leaves a truncated file that looks finished."""
+run never leaves a truncated file that looks finished.
+
+Also the house rules every verb shares: outputs get the modes the umask gives any file
+the user writes (``mkstemp``/``mkdtemp`` alone would give 0600/0700); a folder is
+replaced only when it holds the marker its verb wrote (:func:`owned`); label and list
+files are read through :func:`read_text` (BOM stripped, binary refused).
+"""
 
 from __future__ import annotations
 
@@ -13,6 +19,23 @@ from pathlib import Path
 import numpy as np
 
 
+def _umask() -> int:
+    try:  # Linux says it without changing it (os.umask would, for every thread at once)
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def share_mode(path, folder: bool = False) -> None:
+    """Give ``path`` the mode ``open``/``mkdir`` would have given it under the umask."""
+    os.chmod(path, (0o777 if folder else 0o666) & ~_umask())
+
+
 @contextmanager
 def atomic_path(path, suffix: str = ""):
     """Yield a temporary path in the target's folder; rename it onto `path` on success."""
@@ -20,6 +43,7 @@ def atomic_path(path, suffix: str = ""):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + suffix, dir=path.parent)
     os.close(fd)
+    share_mode(tmp)
     try:
         yield Path(tmp)
         os.replace(tmp, path)
@@ -65,32 +89,129 @@ def read_json_if_exists(path):
         raise ContractError(f"not valid JSON ({e.msg})", path) from None
 
 
-def read_jsonl(path) -> list:
+def read_jsonl(path, with_lines: bool = False) -> list:
+    """The rows of a JSON-lines file (blank lines skipped); with ``with_lines``, (line, row)."""
     from .errors import ContractError
 
     rows = []
-    with open(path) as f:
-        for i, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError as e:
-                raise ContractError(f"not valid JSON ({e.msg})", path, i) from None
+    for i, line in enumerate(read_text(path).splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError as e:
+            raise ContractError(f"not valid JSON ({e.msg})", path, i) from None
+        rows.append((i, row) if with_lines else row)
     return rows
 
 
-@contextmanager
-def atomic_dir(path, overwrite: bool = False):
-    """Build a folder under a temporary name and rename it into place when complete."""
+def read_text(path, what: str = "file", max_lines: int | None = None) -> str:
+    """The text of a label, list or table file: UTF-8, a leading BOM dropped (an editor's
+    BOM would otherwise glue itself to the first field and lose that line), and a file
+    that is not text refused with the byte that gives it away. With ``max_lines``, a
+    longer file is refused before it is decoded (memory stays bounded)."""
+    from .errors import ContractError
+
+    data = Path(path).read_bytes()
+    lines = data.count(b"\n") if max_lines is not None else 0
+    if max_lines is not None and lines > max_lines:
+        raise ContractError(f"{lines} lines; at most {max_lines} are read from a {what}", path)
+    if data.startswith(b"\xef\xbb\xbf"):
+        data = data[3:]
+    nul = data.find(b"\0")
+    if nul >= 0:
+        raise ContractError(f"not a text {what} (NUL byte at offset {nul})", path)
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ContractError(f"not a text {what} (byte 0x{data[e.start]:02x} at offset {e.start} "
+                            "is not UTF-8)", path) from None
+
+
+# ----------------------------------------------------------------------------- ownership
+#: the marker a verb leaves in a folder it made; only a folder holding it may be replaced
+OWNER_FILE = ".modest-bench.json"
+
+
+def owned(folder, kind: str, marker: str = OWNER_FILE) -> bool:
+    """True when ``folder/marker`` is a JSON object whose ``kind`` is ``kind``: the proof
+    that modest-bench itself wrote the folder, which ``--overwrite`` needs (the one rule for
+    what any verb may delete)."""
+    p = Path(folder) / marker
+    try:
+        obj = json.loads(p.read_text()) if p.is_file() else None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(obj, dict) and obj.get("kind") == kind
+
+
+def mark_owned(folder, kind: str) -> None:
+    write_json(Path(folder) / OWNER_FILE, {"kind": kind, "written_by": "modest-bench"})
+
+
+def check_replaceable(folder, kind: str, marker: str = OWNER_FILE, what: str = "folder") -> bool:
+    """Whether ``folder`` holds something to replace (False: absent or empty). Raises
+    ConfigError when it holds files but not the marker of ``kind``."""
+    from .errors import ConfigError
+
+    folder = Path(folder)
+    if not folder.exists():
+        return False
+    if not folder.is_dir():
+        raise ConfigError(f"{folder}: exists and is not a folder")
+    if not any(folder.iterdir()):
+        return False
+    if not owned(folder, kind, marker):
+        raise ConfigError(f"{folder}: not empty and not a {what} written by modest-bench "
+                          f"(no {marker} of kind {kind!r}); refusing to delete it, choose another path")
+    return True
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def tmp_dir(path) -> Path:
+    """A temporary folder beside ``path`` named ``.NAME.tmp-PID-XXXX``; folders of that
+    name whose process is gone (a kill -9) are removed first, so they never pile up."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    prefix = f".{path.name}.tmp-"
+    for old in path.parent.glob(prefix + "*"):
+        pid = old.name[len(prefix):].split("-", 1)[0]
+        if pid.isdigit() and not _alive(int(pid)) and old.is_dir():
+            shutil.rmtree(old, ignore_errors=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}-", dir=path.parent))
+    share_mode(tmp, folder=True)
+    return tmp
+
+
+@contextmanager
+def atomic_dir(path, overwrite: bool = False, kind: str = "output", marker: str = OWNER_FILE):
+    """Build a folder under a temporary name and rename it into place when complete.
+
+    The folder gets the ownership marker of ``kind`` (unless ``marker`` names a file the
+    caller writes itself); an existing ``path`` is replaced only with ``overwrite`` and
+    when it is empty or holds that marker (:func:`check_replaceable`)."""
+    from .errors import ConfigError
+
+    path = Path(path)
+    if path.exists() and not overwrite and (not path.is_dir() or any(path.iterdir())):
+        raise ConfigError(f"{path}: exists; pass --overwrite to replace it")
+    check_replaceable(path, kind, marker)
+    tmp = tmp_dir(path)
     try:
+        if marker == OWNER_FILE:
+            mark_owned(tmp, kind)
         yield tmp
         if path.exists():
-            if not overwrite:
-                raise FileExistsError(path)
+            check_replaceable(path, kind, marker)
             shutil.rmtree(path)
         os.replace(tmp, path)
     except BaseException:

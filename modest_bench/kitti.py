@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ContractError
-from .io_utils import write_bytes, write_text
+from .io_utils import read_text, write_bytes, write_text
 
 #: KITTI classes kept as ground truth, and the grouped class of each source category.
 GT_CLASSES = ("Car", "Truck", "Pedestrian", "Cyclist")
@@ -182,8 +182,7 @@ def read_labels(path, types=None, require_score=False, validate=True) -> Labels:
     path = Path(path)
     if not path.is_file():
         raise ContractError("label file is missing", path)
-    with open(path) as f:
-        return parse_label_lines(f, path, types, require_score, validate)
+    return parse_label_lines(read_text(path, "label file").splitlines(), path, types, require_score, validate)
 
 
 def write_labels(path, labels: Labels) -> None:
@@ -247,29 +246,28 @@ def read_calib(path) -> Calib:
     if not path.is_file():
         raise ContractError("calib file is missing", path)
     found = {}
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            if ":" not in line:
-                raise ContractError("expected 'KEY: numbers'", path, lineno)
-            key, rest = line.split(":", 1)
-            key = key.strip()
-            if key == "Tr_velo_cam":  # KITTI tracking spelling
-                key = "Tr_velo_to_cam"
-            if key == "Tr_imu_velo":
-                key = "Tr_imu_to_velo"
-            if key not in Calib._SHAPES:
-                continue
-            try:
-                vals = np.array([float(v) for v in rest.split()])
-            except ValueError:
-                raise ContractError(f"{key} has a non-number", path, lineno) from None
-            shape = Calib._SHAPES[key]
-            if vals.size != shape[0] * shape[1] or not np.all(np.isfinite(vals)):
-                raise ContractError(f"{key} needs {shape[0] * shape[1]} finite numbers, "
-                                    f"got {vals.size}", path, lineno)
-            found[key] = vals.reshape(shape)
+    for lineno, line in enumerate(read_text(path, "calib file").splitlines(), 1):
+        if not line.strip():
+            continue
+        if ":" not in line:
+            raise ContractError("expected 'KEY: numbers'", path, lineno)
+        key, rest = line.split(":", 1)
+        key = key.strip()
+        if key == "Tr_velo_cam":  # KITTI tracking spelling
+            key = "Tr_velo_to_cam"
+        if key == "Tr_imu_velo":
+            key = "Tr_imu_to_velo"
+        if key not in Calib._SHAPES:
+            continue
+        try:
+            vals = np.array([float(v) for v in rest.split()])
+        except ValueError:
+            raise ContractError(f"{key} has a non-number", path, lineno) from None
+        shape = Calib._SHAPES[key]
+        if vals.size != shape[0] * shape[1] or not np.all(np.isfinite(vals)):
+            raise ContractError(f"{key} needs {shape[0] * shape[1]} finite numbers, "
+                                f"got {vals.size}", path, lineno)
+        found[key] = vals.reshape(shape)
     for key in ("P2", "Tr_velo_to_cam"):
         if key not in found:
             raise ContractError(f"{key} is missing", path)
@@ -308,7 +306,7 @@ def read_pose(path) -> np.ndarray:
     if not path.is_file():
         raise ContractError("pose file is missing", path)
     try:
-        vals = np.array([float(v) for v in path.read_text().split()])
+        vals = np.array([float(v) for v in read_text(path, "pose file").split()])
     except ValueError:
         raise ContractError("pose has a non-number", path) from None
     if vals.size != 16 or not np.all(np.isfinite(vals)):

@@ -5,6 +5,7 @@ contract of DESIGN.md. Every rejection names the file and the line (or pickle en
 
 from __future__ import annotations
 
+import os
 import pickle
 from pathlib import Path
 
@@ -13,10 +14,17 @@ from tqdm.auto import tqdm
 
 from ..dataset import Dataset
 from ..errors import ConfigError, ContractError
+from ..io_utils import read_text
 from ..kitti import FRAME_ID_RE, Labels, parse_label_lines, read_labels
 
 #: prediction lines of this type are KITTI "don't care" regions, not detections
 SKIPPED_PRED_TYPES = ("DontCare",)
+
+#: boxes one frame may hold: a 1e6-line frame took 1.26 GB to parse and match; no detector
+#: needs this many (KITTI frames hold < 100 objects), so a longer file is refused unread
+MAX_BOXES_PER_FRAME = 100_000
+#: bytes of a prediction file read at most (MAX_BOXES_PER_FRAME lines of 400 characters)
+MAX_PRED_FILE_BYTES = 400 * MAX_BOXES_PER_FRAME
 
 
 # ----------------------------------------------------------------------------- frames
@@ -26,7 +34,7 @@ def read_frame_list(path) -> list[str]:
     if not path.is_file():
         raise ContractError("frame list is missing", path)
     ids, seen = [], {}
-    for lineno, raw in enumerate(path.read_text().splitlines(), 1):
+    for lineno, raw in enumerate(read_text(path, "frame list").splitlines(), 1):
         fid = raw.strip()
         if not fid:
             continue
@@ -122,14 +130,17 @@ def read_prediction_file(path, strict: bool = False) -> Labels:
     path = Path(path)
     if not path.is_file():
         raise ContractError("prediction file is missing", path)
-    with open(path) as f:
-        lines = f.read().splitlines()
+    size = os.path.getsize(path)
+    if size > MAX_PRED_FILE_BYTES:
+        raise ContractError(f"{size} bytes; a prediction file may hold at most {MAX_BOXES_PER_FRAME} "
+                            f"boxes ({MAX_PRED_FILE_BYTES} bytes)", path)
+    lines = read_text(path, "prediction file", max_lines=MAX_BOXES_PER_FRAME).splitlines()
+    # DontCare regions (KITTI writes them with sizes -1) become blank lines before the
+    # size check, so every other line keeps its number in the messages
+    lines = ["" if ln.split(None, 1)[:1] and ln.split(None, 1)[0] in SKIPPED_PRED_TYPES else ln
+             for ln in lines]
     labels = parse_label_lines(lines, path)
     linenos = [i for i, ln in enumerate(lines, 1) if ln.strip()]
-    keep = np.array([t not in SKIPPED_PRED_TYPES for t in labels.type], bool)
-    if not keep.all():
-        labels = labels.subset(keep)
-        linenos = [n for n, k in zip(linenos, keep) if k]
     _check_scores(labels, path, linenos, strict)
     return labels
 
@@ -193,7 +204,10 @@ def restricted_load(path):
             return RestrictedUnpickler(f).load()
     except pickle.UnpicklingError as e:
         raise ContractError(str(e), path) from None
-    except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError) as e:
+    except MemoryError:
+        raise ContractError("not a readable pickle (it asks for more memory than there is)", path) from None
+    except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError, LookupError,
+            OverflowError, UnicodeError) as e:
         raise ContractError(f"not a readable pickle ({type(e).__name__}: {e})", path) from None
 
 
@@ -246,23 +260,26 @@ def load_result_pkl(path, frames, strict: bool = False) -> dict[str, Labels]:
             raise ContractError(f"entry {k} (frame {fid}): key 'name' is missing", path)
         names = np.asarray(entry["name"]).reshape(-1)
         n = len(names)
+        if n > MAX_BOXES_PER_FRAME:
+            raise ContractError(f"entry {k} (frame {fid}): {n} boxes; a frame may hold at most "
+                                f"{MAX_BOXES_PER_FRAME}", path)
         loc = _entry_array(entry, "location", n, 3, path, k, fid)
         dims_lhw = _entry_array(entry, "dimensions", n, 3, path, k, fid)
         ry = _entry_array(entry, "rotation_y", n, None, path, k, fid)
         score = _entry_array(entry, "score", n, None, path, k, fid)
-        if n and (dims_lhw <= 0).any():
-            bad = int(np.flatnonzero((dims_lhw <= 0).any(1))[0])
+        keep = np.array([str(t) not in SKIPPED_PRED_TYPES for t in names], bool)
+        if n and ((dims_lhw <= 0).any(1) & keep).any():
+            bad = int(np.flatnonzero((dims_lhw <= 0).any(1) & keep)[0])
             raise ContractError(f"entry {k} (frame {fid}), box {bad}: non-positive size "
                                 f"l h w = {dims_lhw[bad].tolist()}", path)
-        if strict and n and ((score < 0) | (score > 1)).any():
-            bad = int(np.flatnonzero((score < 0) | (score > 1))[0])
+        if strict and n and (((score < 0) | (score > 1)) & keep).any():
+            bad = int(np.flatnonzero(((score < 0) | (score > 1)) & keep)[0])
             raise ContractError(f"entry {k} (frame {fid}), box {bad}: score {score[bad]!r} is "
                                 "outside [0, 1] (--strict)", path)
         bbox = entry.get("bbox")
         bbox = np.asarray(bbox, np.float64).reshape(n, 4) if bbox is not None and np.size(bbox) == 4 * n else None
         lab = Labels.from_boxes(loc, dims_lhw[:, [1, 2, 0]], ry, type=[str(t) for t in names],
                                 score=score, bbox=bbox)
-        keep = np.array([t not in SKIPPED_PRED_TYPES for t in lab.type], bool)
         out[fid] = lab if keep.all() else lab.subset(keep)
     missing = [f for f in frames if f not in out]
     if missing:

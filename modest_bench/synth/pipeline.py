@@ -8,7 +8,7 @@ from pathlib import Path
 from .. import __version__
 from ..errors import ConfigError
 from ..executors import map_frames
-from ..io_utils import atomic_dir
+from ..io_utils import atomic_dir, owned
 from . import lyft, nuscenes
 from .camera import front_image_png, map_png
 from .presets import DISTRICTS, FORMATS, make_config
@@ -17,6 +17,8 @@ from .tables import build_tables
 
 SPECS = {"lyft": lyft.SPEC, "nuscenes": nuscenes.SPEC}
 MARKER = "synth.json"
+#: synth.json's "kind": the ownership proof ``--overwrite`` checks (io_utils.owned)
+MARKER_KIND = "modest-bench synth"
 
 
 def generate(out, preset: str = "tiny", fmt: str = "lyft", seed: int = 0, overwrite: bool = False, *,
@@ -54,7 +56,7 @@ def generate(out, preset: str = "tiny", fmt: str = "lyft", seed: int = 0, overwr
     replace = _check_out(out, overwrite)
     spec = SPECS[fmt]
     p = plan(cfg, fmt, seed)
-    with atomic_dir(out, overwrite=replace) as tmp:
+    with atomic_dir(out, overwrite=replace, kind=MARKER_KIND, marker=MARKER) as tmp:
         jobs, index, owner = [], [], []
         for seq in p.sequences:
             log_name = spec.log_name(seq, seq.scans[0].timestamp)
@@ -82,7 +84,7 @@ def generate(out, preset: str = "tiny", fmt: str = "lyft", seed: int = 0, overwr
         for name in sorted(tables):
             (tdir / f"{name}.json").write_text(json.dumps(tables[name]) + "\n")
         lidar = cfg.lidar(fmt)
-        meta = {"generator": f"modest-bench {__version__} synth", "preset": preset, "seed": seed, "format": fmt,
+        meta = {"kind": MARKER_KIND, "generator": f"modest-bench {__version__} synth", "preset": preset, "seed": seed, "format": fmt,
                 "tables": spec.tables_dir, "version": spec.tables_dir if fmt == "nuscenes" else "v1.01",
                 "districts": [{"index": i, "centre_xy": list(c)} for i, c in enumerate(DISTRICTS[fmt])],
                 "split_rule": ({"axis": "y", "cutoff": 1700.0} if fmt == "lyft" else {"axis": "x", "cutoff": 1500.0}),
@@ -105,6 +107,7 @@ def _check_out(out: Path, overwrite: bool) -> bool:
         return True
     if not overwrite:
         raise ConfigError(f"{out}: folder is not empty (use --overwrite to replace a synthetic dataset)")
-    if not (out / MARKER).is_file():
-        raise ConfigError(f"{out}: not a modest-bench synthetic dataset (no {MARKER}); refusing to overwrite it")
+    if not owned(out, MARKER_KIND, MARKER):
+        raise ConfigError(f"{out}: not a modest-bench synthetic dataset (no {MARKER} of kind "
+                          f"{MARKER_KIND!r}); refusing to overwrite it")
     return True
