@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import warnings
 from functools import partial
@@ -29,16 +30,20 @@ import numpy as np
 from modest_bench import __version__
 from modest_bench.errors import ConfigError, ContractError, DataError
 from modest_bench.executors import map_frames
-from modest_bench.io_utils import write_json, write_jsonl, write_text
+from modest_bench.io_utils import check_replaceable, read_json_if_exists, write_json, write_jsonl, write_text
 from modest_bench.kitti import GT_CLASSES, Calib
 
-from .kitti_writer import convert_frame, quaternion_matrix, remove_stale_tmp, source_points
+from .kitti_writer import convert_frame, frame_paths, quaternion_matrix, remove_stale_tmp, source_points
 from .split import split_sequences
 from .traversals import TraversalParams, build_traversal_index
 
 #: bumped whenever the output of the same input changes
 CONVERTER_VERSION = "1"
 PLAN_FILE = ".convert_plan.json"
+#: the plan's "kind": DATA's ownership proof, the only folder --overwrite may delete
+PLAN_KIND = "modest-bench convert plan"
+#: id -> (size, mtime_ns) of the frame's source files when it was converted (resume check)
+SOURCES_FILE = ".convert_sources.json"
 
 #: camera x = -LiDAR y, camera y = -LiDAR z, camera z = LiDAR x (ARCHITECTURE.md)
 AXIS_PERMUTATION = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
@@ -87,6 +92,25 @@ def collect_annotations(get, tokens, class_map: dict):
         types.append(cls)
         kept.append(token)
     return centre, wlh, quat, types, kept
+
+
+def raw_file(raw, name, where: str) -> str:
+    """``RAW/name`` for a file name a table gives; the one path rule of every converter: the
+    name must stay inside RAW once ``..`` is resolved (absolute names and ``../`` are
+    refused; symlinks the user placed inside RAW are followed, e.g. Kaggle's lidar folder)."""
+    root = os.path.normpath(os.path.abspath(str(raw)))
+    if not isinstance(name, str) or not name:
+        raise ContractError(f"{where}: file name {name!r} is not a non-empty string")
+    path = os.path.normpath(os.path.join(root, name))
+    if os.path.isabs(name) or not path.startswith(root + os.sep):
+        raise ContractError(f"{where}: file name {name!r} points outside RAW ({root}); refused")
+    return path
+
+
+def table_error(e: Exception, where: str, tables) -> ContractError:
+    """The one message for a table record that lacks a field or has one of the wrong type."""
+    return ContractError(f"{where}: a table record lacks a field or has the wrong type "
+                         f"({type(e).__name__}: {e})", tables)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -200,12 +224,13 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
                       f"{t['dropped_bytes']} bytes (an incomplete point) are dropped (frame {t['frame']})",
                       stacklevel=3)
 
-    plan = {"converter_version": CONVERTER_VERSION, "source": source, "version": version,
+    plan = {"kind": PLAN_KIND, "converter_version": CONVERTER_VERSION, "source": source, "version": version,
             "split": {"axis": axis, "cutoff": split.cutoff}, "traversal": traversal.to_dict(),
             "frames": hashlib.sha256(json.dumps(
                 [[j.id, j.tokens.get("lidar"), j.lidar_path, j.plane_z_max] for j in kept]).encode()
             ).hexdigest()}
     _prepare_out(out, plan, overwrite)
+    _forget_changed_sources(out, kept)
     remove_stale_tmp(out)
     summaries = map_frames(partial(convert_frame, root=str(out)), kept, workers=workers,
                            executor=executor, ray_address=ray_address, desc=f"convert {source}",
@@ -248,26 +273,34 @@ def traversal_rows(kept: list, traversal: TraversalParams) -> list:
 
 def _prepare_out(out: Path, plan: dict, overwrite: bool) -> None:
     plan_path = out / PLAN_FILE
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()):
-        ours = plan_path.is_file() or (out / "meta.json").is_file()
-        same = False
-        if plan_path.is_file():
-            try:
-                same = json.loads(plan_path.read_text()) == plan
-            except json.JSONDecodeError:
-                same = False
-        if same and not overwrite:
+    # ours only when the plan convert writes first says so (a meta.json alone proves nothing)
+    if check_replaceable(out, PLAN_KIND, PLAN_FILE, what="converted dataset"):
+        if json.loads(plan_path.read_text()) == plan and not overwrite:
             return  # resume
-        if not ours:
-            raise ConfigError(f"{out}: exists, is not empty and is not a converted dataset; "
-                              f"choose another --out")
         if not overwrite:
             raise ConfigError(f"{out}: holds a conversion with other parameters or inputs; "
                               f"pass --overwrite to replace it")
         shutil.rmtree(out)
     write_json(out / PLAN_FILE, plan)
+
+
+def _source_stat(job) -> list:
+    out = []
+    for p in (job.lidar_path, job.image_path):
+        st = os.stat(p) if p and os.path.isfile(p) else None
+        out.append(None if st is None else [st.st_size, st.st_mtime_ns])
+    return out
+
+
+def _forget_changed_sources(out: Path, kept: list) -> None:
+    """Un-finish the frames whose source lidar or image changed (size or mtime) since they
+    were converted, so that resuming reconverts them; then record the current stats."""
+    old = read_json_if_exists(out / SOURCES_FILE) or {}
+    now = {j.id: _source_stat(j) for j in kept}
+    for j in kept:
+        if old.get(j.id) != now[j.id]:
+            frame_paths(out, j)["velodyne"].unlink(missing_ok=True)  # the completion mark
+    write_json(out / SOURCES_FILE, now)
 
 
 LAST_RUN_FILE = ".convert_last_run.json"

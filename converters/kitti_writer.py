@@ -162,18 +162,33 @@ def image_kind(source: str | None) -> str:
 
 def write_image(path: Path, source: str | None, size) -> str:
     """Copy a PNG, re-encode any other image as PNG, or write a blank one of ``size``.
-    Returns "copied", "converted" or "blank"."""
+    Returns "copied", "converted" or "blank". A source that is not an image (or a ``.png``
+    that is no PNG) is a ContractError naming it: nothing unchecked lands in DATA."""
     if source and os.path.isfile(source):
-        if source.lower().endswith(".png"):
-            write_bytes(path, Path(source).read_bytes())
-            return "copied"
-        from PIL import Image
+        from PIL import Image, UnidentifiedImageError
 
         from modest_bench.io_utils import atomic_path
 
-        with Image.open(source) as img, atomic_path(path) as tmp:
-            img.convert("RGB").save(tmp, format="PNG")
-        return "converted"
+        png = source.lower().endswith(".png")
+        try:
+            if png:
+                data = Path(source).read_bytes()
+                with Image.open(io.BytesIO(data)) as img:
+                    if img.format != "PNG":
+                        raise ContractError(f"camera image is a {img.format}, not a PNG", source)
+                    img.verify()  # every chunk's CRC: a truncated or doctored file fails here
+                write_bytes(path, data)
+                return "copied"
+            with Image.open(source) as img, atomic_path(path) as tmp:
+                img.convert("RGB").save(tmp, format="PNG")
+            return "converted"
+        except (UnidentifiedImageError, SyntaxError, ValueError, EOFError) as e:
+            raise ContractError(f"camera image is not a readable image ({type(e).__name__}: {e})",
+                                source) from None
+        except OSError as e:  # PIL's truncated-file errors are OSErrors without errno
+            if e.errno is not None:
+                raise
+            raise ContractError(f"camera image is not a readable image ({e})", source) from None
     write_bytes(path, blank_png(*size))
     return "blank"
 
@@ -208,9 +223,11 @@ def convert_frame(job: FrameJob, root: str) -> dict:
     if len(scan) != job.expected_points:
         raise ContractError(f"frame {job.id}: expected {job.expected_points} points, read {len(scan)}",
                             job.lidar_path)
-    if not np.all(np.isfinite(scan[:, :3])):
-        bad = int(np.flatnonzero(~np.all(np.isfinite(scan[:, :3]), axis=1))[0])
-        raise ContractError(f"frame {job.id}: point {bad} has non-finite coordinates", job.lidar_path)
+    finite = np.isfinite(scan[:, :4])
+    if not finite.all():  # intensity too: DATA holds only finite numbers
+        bad = int(np.flatnonzero(~finite.all(axis=1))[0])
+        what = "coordinates" if not finite[bad, :3].all() else "intensity"
+        raise ContractError(f"frame {job.id}: point {bad} has non-finite {what}", job.lidar_path)
     points = np.empty((len(scan), 4), np.float32)
     points[:, :3] = scan[:, :3].astype(np.float64) @ np.asarray(job.sensor_rotation).T
     points[:, 3] = scan[:, 3]

@@ -15,7 +15,7 @@ import numpy as np
 
 from modest_bench.errors import ConfigError, ContractError, DataError
 
-from .common import LYFT_CLASSES, camera_calib, collect_annotations, lidar_frame, run_conversion
+from .common import LYFT_CLASSES, camera_calib, collect_annotations, lidar_frame, raw_file, run_conversion, table_error
 from .kitti_writer import FrameJob
 from .traversals import HEADING_TOL_DEG, TraversalParams
 
@@ -71,13 +71,19 @@ def lyft_jobs(ds, *, lidar="LIDAR_TOP", camera="CAM_FRONT", planes=False) -> lis
     """One FrameJob a LiDAR keyframe of every scene (no id, no split yet)."""
     # grouped from the sample table rather than walked along ``next``: a partial table
     # (the public sample holds one sample of a 126-sample scene) has dangling links
-    scenes = {s["token"]: s for s in ds.scene}
-    jobs = []
-    for sample in sorted(ds.sample, key=lambda r: (r["timestamp"], r["token"])):
-        scene = scenes.get(sample["scene_token"])
-        if scene is None:
-            raise DataError(f"sample {sample['token']}: its scene {sample['scene_token']} is not in scene.json")
-        jobs.append(_job(ds, scene, sample, lidar, camera, planes))
+    tables = getattr(ds, "table_root", None) or getattr(ds, "json_path", None)
+    where = "scene.json / sample.json"
+    try:
+        scenes = {s["token"]: s for s in ds.scene}
+        jobs = []
+        for sample in sorted(ds.sample, key=lambda r: (r["timestamp"], r["token"])):
+            where = f"sample {sample.get('token')!r}"
+            scene = scenes.get(sample["scene_token"])
+            if scene is None:
+                raise DataError(f"sample {sample['token']}: its scene {sample['scene_token']} is not in scene.json")
+            jobs.append(_job(ds, scene, sample, lidar, camera, planes))
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+        raise table_error(e, where, tables) from None
     return jobs
 
 
@@ -99,9 +105,9 @@ def _job(ds, scene, sample, lidar, camera, planes) -> FrameJob:
         id="", sequence=scene["name"], timestamp=float(sd["timestamp"]), keyframe=True,
         tokens={"scene": scene["token"], "sample": sample["token"], "lidar": sd["token"],
                 "camera": cam_sd["token"]},
-        lidar_path=str(ds.get_sample_data_path(sd["token"])), reader="lyft",
+        lidar_path=raw_file(ds.data_path, sd["filename"], f"{where}, sample_data {sd['token']}"), reader="lyft",
         sensor_rotation=rot, pose=pose, calib=camera_calib(lidar_cs, cam_cs), image_size=size,
-        image_path=str(ds.get_sample_data_path(cam_sd["token"])),
+        image_path=raw_file(ds.data_path, cam_sd["filename"], f"{where}, sample_data {cam_sd['token']}"),
         box_centre=np.array(centre, np.float64).reshape(-1, 3),
         box_wlh=np.array(wlh, np.float64).reshape(-1, 3),
         box_rotation=np.array(quat, np.float64).reshape(-1, 4), box_type=types,

@@ -17,7 +17,7 @@ import numpy as np
 
 from modest_bench.errors import ConfigError, ContractError, DataError
 
-from .common import NUSCENES_CLASSES, camera_calib, collect_annotations, lidar_frame, run_conversion
+from .common import NUSCENES_CLASSES, camera_calib, collect_annotations, lidar_frame, raw_file, run_conversion, table_error
 from .kitti_writer import FrameJob
 from .lyft import TABLES
 from .traversals import HEADING_TOL_DEG, TraversalParams
@@ -60,6 +60,13 @@ def load_nuscenes(raw, version=None):
 def nuscenes_jobs(nusc, *, location="boston-seaport", sweeps=True, lidar="LIDAR_TOP",
                   camera="CAM_FRONT", planes=False) -> list:
     """FrameJobs of the keyframes (and sweeps) of the scenes at ``location`` (None: all)."""
+    try:
+        return _nuscenes_jobs(nusc, location, sweeps, lidar, camera, planes)
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as e:
+        raise table_error(e, "a scene, sample or sample_data record", getattr(nusc, "table_root", None)) from None
+
+
+def _nuscenes_jobs(nusc, location, sweeps, lidar, camera, planes) -> list:
     jobs = []
     by_scene: dict = {}
     for s in nusc.sample:
@@ -115,9 +122,9 @@ def _job(nusc, scene, sd, camera, planes) -> FrameJob:
         tokens["camera"] = cam_sd["token"]
     return FrameJob(
         id="", sequence=scene["name"], timestamp=float(sd["timestamp"]), keyframe=key, tokens=tokens,
-        lidar_path=str(Path(nusc.dataroot) / sd["filename"]), reader="nuscenes",
+        lidar_path=raw_file(nusc.dataroot, sd["filename"], f"sample_data {sd['token']}"), reader="nuscenes",
         sensor_rotation=rot, pose=pose, calib=camera_calib(lidar_cs, cam_cs), image_size=size,
-        image_path=str(Path(nusc.dataroot) / cam_sd["filename"]) if key else None,
+        image_path=raw_file(nusc.dataroot, cam_sd["filename"], f"sample_data {cam_sd['token']}") if key else None,
         box_centre=np.array(centre, np.float64).reshape(-1, 3),
         box_wlh=np.array(wlh, np.float64).reshape(-1, 3),
         box_rotation=np.array(quat, np.float64).reshape(-1, 4), box_type=types,
