@@ -219,12 +219,13 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
         if not train_frames:
             raise ContractError(f"no label file for any of the {len(all_train)} train frames", src)
         r0_hash = hash_label_dir(src, train_frames)
-    work.mkdir(parents=True, exist_ok=True)
-    ds = Dataset(_data_view(source_ds, work / "data", train_frames, test_frames))
+    # the detector is checked before WORK is touched: a typo leaves nothing behind
     det = detector if hasattr(detector, "train") else get_detector(detector, **(detector_options or {}))
     if warm_start and not supports_init_checkpoint(det):
         raise ConfigError(f"detector {getattr(det, 'name', det)!r} cannot warm-start (its train() takes no "
                           "init_checkpoint)")
+    work.mkdir(parents=True, exist_ok=True)
+    ds = Dataset(_data_view(source_ds, work / "data", train_frames, test_frames))
     det_hash = _hash_json(detector_config(det))
     data_hash = hash_data(ds, pp_filter and rounds > 0)
     protocol = protocol or _default_protocol(ds)

@@ -70,6 +70,9 @@ PP_SCORE_VERSION = 1
 PP_DIR = "pp_score"
 MANIFEST = "manifest.json"
 LAST_RUN = "last_run.json"
+#: frame -> stat digest of the scans its score was computed from (resume check; run
+#: bookkeeping, kept out of the manifest that others hash)
+INPUTS = "inputs.json"
 
 #: one world-frame index per sequence serves this many consecutive origin frames: more
 #: frames share the build, but every extra frame adds its scans to the index
@@ -290,6 +293,39 @@ def read_manifest(data) -> dict | None:
     return read_json_if_exists(Path(data) / PP_DIR / MANIFEST)
 
 
+def _scans_digest(data: Dataset, fid: str, travs, stats: dict) -> str:
+    """Digest of (size, mtime_ns) of the frame's scan and of every traversal scan."""
+    rows = []
+    for f in [fid, *(g for t in travs for g in t.frames)]:
+        if f not in stats:
+            try:
+                st = os.stat(data.path("velodyne", f, ".bin"))
+                stats[f] = [st.st_size, st.st_mtime_ns]
+            except OSError:
+                stats[f] = None
+        rows.append([f, stats[f]])
+    return hashlib.sha256(json.dumps(rows).encode()).hexdigest()
+
+
+def _npy_fits(path: Path, scan: Path) -> bool:
+    """A cached score file is reused only when its header says float32 (N,) with N the
+    points of its scan (read from the headers alone)."""
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read = {(1, 0): np.lib.format.read_array_header_1_0,
+                    (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+            if read is None:
+                return False
+            shape, fortran, dtype = read(f)
+            data_start = f.tell()
+        points = os.path.getsize(scan) // 16
+    except (OSError, ValueError):
+        return False
+    return (dtype == np.float32 and shape == (points,) and not fortran
+            and os.path.getsize(path) == data_start + 4 * points)
+
+
 def _wipe(out_dir: Path) -> None:
     # the manifest goes first: a folder without one is never trusted
     (out_dir / MANIFEST).unlink(missing_ok=True)
@@ -356,18 +392,27 @@ def compute_pp_scores(data, split: str = "train", radius: float = 0.3, workers: 
     write_json(out_dir / MANIFEST, manifest)
 
     todo, skipped, reused = [], {}, 0
+    old_inputs = (read_json_if_exists(out_dir / INPUTS) or {}) if old else {}
+    inputs, stats = dict(old_inputs), {}
     for fid in ids:
         travs = traversals.get(fid)
         if not travs:
             skipped[fid] = "no traversals in traversals.jsonl"
         elif len(travs) < 2:
             skipped[fid] = f"{len(travs)} traversal (the PP score needs >= 2)"
-        elif (out_dir / f"{fid}.npy").is_file():
-            # written under these very params (any other run wiped the folder first)
-            manifest["frames"][fid] = len(travs)
-            reused += 1
         else:
-            todo.append((fid, [(t.sequence, list(t.frames)) for t in travs]))
+            inputs[fid] = _scans_digest(ds, fid, travs, stats)
+            # written under these very params (any other run wiped the folder first), from
+            # the same scans, and its header fits the scan
+            if (old_inputs.get(fid) == inputs[fid]
+                    and _npy_fits(out_dir / f"{fid}.npy", ds.path("velodyne", fid, ".bin"))):
+                manifest["frames"][fid] = len(travs)
+                reused += 1
+            else:
+                (out_dir / f"{fid}.npy").unlink(missing_ok=True)  # never left to pass as new
+                todo.append((fid, [(t.sequence, list(t.frames)) for t in travs]))
+    # recorded before computing: a killed run's scores are reusable on the next run
+    write_json(out_dir / INPUTS, dict(sorted(inputs.items())))
     for fid in skipped:
         manifest["frames"].pop(fid, None)
 
@@ -396,7 +441,7 @@ def compute_pp_scores(data, split: str = "train", radius: float = 0.3, workers: 
 
     fn = partial(_run_chunk, str(ds.root), float(radius), bool(fast))
     results = map_frames(fn, chunks, workers=workers, executor=executor, ray_address=ray_address,
-                         desc=f"pp-score ({len(todo)} frames, in runs of <= {size})", progress=progress)
+                         desc=f"pp-score (runs of <= {size} frames)", progress=progress, weight=len)
     n_trav = {fid: len(t) for fid, t in todo}
     for done in results:
         for fid, _ in done:

@@ -319,9 +319,10 @@ def _prepare_out(out: Path, identity: dict, overwrite: bool) -> dict:
         if old.get("kind") != identity["kind"]:
             raise ConfigError(f"{out} holds a manifest.json that is not a seeds manifest; "
                               f"choose another --out")
-    elif out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise ConfigError(f"{out} exists and is not a seeds folder (no manifest.json); "
-                          f"choose another --out, or --overwrite to replace its label files")
+    elif out.is_dir() and any(out.iterdir()):
+        # --overwrite deletes only what seeds wrote, proven by its manifest (io_utils.owned)
+        raise ConfigError(f"{out} exists, is not empty and is not a seeds folder (no seeds "
+                          f"manifest.json); choose another --out")
     same = old is not None and all(old.get(k) == v for k, v in identity.items())
     if same and not overwrite:
         return {**identity, "frames": old.get("frames", {}), "skipped": old.get("skipped", {}),

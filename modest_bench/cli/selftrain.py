@@ -25,7 +25,7 @@ from .train import detector_options
               help="Evaluation protocol (default: by the dataset's source).")
 @click.option("--min-score", type=click.FloatRange(0, 1), default=None,
               help="Predictions below this score do not become pseudo-labels (default: the detector's "
-                   "choice; bev 0.2).")
+                   "pseudo_label_min_score; bev 0.3).")
 @seed_option
 @executor_options
 def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, warm_start, protocol, min_score,

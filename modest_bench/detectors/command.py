@@ -30,11 +30,11 @@ import shlex
 import shutil
 import string
 import subprocess
-import tempfile
 from pathlib import Path
 
 from ..dataset import Dataset
 from ..errors import ConfigError, ContractError, WorkError
+from ..io_utils import check_replaceable, mark_owned, tmp_dir
 from .base import validate_prediction_dir
 
 TRAIN_FIELDS = {"data", "split", "frames", "labels", "workdir", "checkpoint", "seed"}
@@ -125,7 +125,8 @@ class CommandDetector:
             raise ContractError("checkpoint is missing", checkpoint)
         out_dir = Path(out_dir)
         out_dir.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+        check_replaceable(out_dir, "output", what="prediction folder")
+        tmp = tmp_dir(out_dir)  # a killed run's temporary folder goes on the next run
         log = out_dir.parent / f"{out_dir.name}.predict.log"
         try:
             values = {"data": ds.root.resolve(), "split": split,
@@ -139,7 +140,8 @@ class CommandDetector:
                 # name the file as the user will look for it, not the temporary folder
                 raise WorkError(f"predict command wrote malformed predictions: "
                                 f"{str(e).replace(str(tmp), str(out_dir))}") from None
-            if out_dir.exists():
+            mark_owned(tmp, "output")
+            if check_replaceable(out_dir, "output", what="prediction folder"):
                 shutil.rmtree(out_dir)
             os.replace(tmp, out_dir)
         finally:
