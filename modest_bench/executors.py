@@ -99,6 +99,7 @@ def _map_ray(fn, items, workers, address, bar, sizes):
         ray.init(ignore_reinit_error=True, log_to_driver=False, include_dashboard=False,
                  logging_level=logging.ERROR, configure_logging=True, **kwargs)
         started = True
+    restore = _quiet_raylet_messages()
     try:
         remote = ray.remote(_call)
         refs = [remote.remote(fn, it) for it in items]
@@ -117,8 +118,38 @@ def _map_ray(fn, items, workers, address, bar, sizes):
                 bar.update(sizes[index[r]])
         return out
     finally:
+        restore()
         if started:
             ray.shutdown()
+
+
+def _quiet_raylet_messages():
+    """Send the raylet's messages (a worker or node died, a task is retried) to the
+    ``modest_bench.ray`` logger instead of the terminal. Ray prints them from a driver
+    thread whatever ``log_to_driver`` says, through the module function patched here;
+    they stay in Ray's own logs too. Returns the function that undoes the patch."""
+    try:
+        import ray._private.worker as rw
+    except ImportError:
+        return lambda: None
+    original = getattr(rw, "print_to_stdstream", None)
+    if original is None:
+        return lambda: None
+    log = logging.getLogger("modest_bench.ray")
+
+    def to_log(data, ignore_prefix):
+        if data.get("pid") == "raylet":
+            for line in data.get("lines", []):
+                log.info("(raylet) %s", line)
+        else:
+            original(data, ignore_prefix)
+
+    rw.print_to_stdstream = to_log
+
+    def restore():
+        rw.print_to_stdstream = original
+
+    return restore
 
 
 def _call(fn, item):

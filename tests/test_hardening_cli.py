@@ -316,3 +316,36 @@ def test_selftrain_with_an_unknown_detector_creates_no_workspace(tiny_lyft_data,
     assert res.code == 2
     one_error_line(res, "bevv")
     assert not work.exists()
+
+
+# ----------------------------------------------------------------------------- row 15, Ray
+def test_ray_survives_a_killed_worker_and_keeps_the_terminal_clean(tiny_lyft_pp, tmp_path):
+    pytest.importorskip("ray")
+    data = tmp_path / "data"
+    shutil.copytree(tiny_lyft_pp, data, ignore=shutil.ignore_patterns("pp_score"), symlinks=True)
+    proc = subprocess.Popen([*CLI, "pp-score", "--data", str(data), "--executor", "ray", "--workers", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+    def ray_task():
+        for d in Path("/proc").iterdir():
+            try:
+                if d.name.isdigit() and (d / "cmdline").read_bytes().startswith(b"ray::_call"):
+                    return int(d.name)
+            except OSError:
+                continue
+        return None
+
+    try:
+        pid = _wait(ray_task, 240)
+        assert pid, "no Ray task started"
+        time.sleep(1.0)
+        os.kill(pid, signal.SIGKILL)  # a worker dies mid-task: Ray retries it
+        out, err = proc.communicate(timeout=600)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err[-1500:]
+    assert out.splitlines() == [ln for ln in out.splitlines() if ln.startswith("pp-score:")], out[-1500:]
+    assert "raylet" not in out + err, (out + err)[-1500:]
+    for f in json.loads((tiny_lyft_pp / "pp_score" / "manifest.json").read_text())["frames"]:
+        assert (data / "pp_score" / f"{f}.npy").read_bytes() == (tiny_lyft_pp / "pp_score" / f"{f}.npy").read_bytes(), f
