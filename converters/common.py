@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import warnings
@@ -38,7 +39,7 @@ from .split import split_sequences
 from .traversals import TraversalParams, build_traversal_index
 
 #: bumped whenever the output of the same input changes
-CONVERTER_VERSION = "1"
+CONVERTER_VERSION = "2"  # 2: label angles through libm (kitti.arctan2)
 PLAN_FILE = ".convert_plan.json"
 #: the plan's "kind": DATA's ownership proof, the only folder --overwrite may delete
 PLAN_KIND = "modest-bench convert plan"
@@ -162,7 +163,7 @@ def camera_calib(lidar_cs: dict, camera_cs: dict) -> Calib:
 
 def heading(pose: np.ndarray) -> float:
     """World yaw of the LiDAR x axis, radians."""
-    return float(np.arctan2(pose[1, 0], pose[0, 0]))
+    return math.atan2(float(pose[1, 0]), float(pose[0, 0]))  # libm: see kitti.arctan2
 
 
 # ----------------------------------------------------------------------------- conversion

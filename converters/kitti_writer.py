@@ -10,6 +10,7 @@ before skipping it.
 from __future__ import annotations
 
 import io
+import math
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ import numpy as np
 from modest_bench.errors import ContractError
 from modest_bench.geometry import in_camera_fov, lidar_to_labels
 from modest_bench.io_utils import write_bytes
-from modest_bench.kitti import GT_CLASSES, Calib, Labels, read_labels, write_calib, write_labels, write_pose, write_velodyne
+from modest_bench.kitti import GT_CLASSES, Calib, Labels, arctan2, read_labels, write_calib, write_labels, write_pose, write_velodyne
 
 #: output folders under DATA/training, and the extension of each
 KINDS = {"velodyne": ".bin", "calib": ".txt", "pose": ".txt", "label_2": ".txt",
@@ -133,12 +134,13 @@ def world_boxes_to_lidar(centre, wlh, rotation, pose) -> np.ndarray:
     rot, t = pose[:3, :3], pose[:3, 3]
     local = (centre - t) @ rot  # R^T (c - t) for every row
     heading = np.array([quaternion_matrix(q)[:, 0] for q in np.asarray(rotation).reshape(-1, 4)])
-    yaw_w = np.arctan2(heading[:, 1], heading[:, 0])
+    yaw_w = arctan2(heading[:, 1], heading[:, 0])  # libm, whatever the memory layout
     up = rot[:, 2]  # the LiDAR z axis in world
-    c, s = np.cos(yaw_w), np.sin(yaw_w)
+    c = np.array([math.cos(a) for a in yaw_w.tolist()])
+    s = np.array([math.sin(a) for a in yaw_w.tolist()])
     v = np.column_stack([c, s, -(up[0] * c + up[1] * s) / up[2]])  # in the LiDAR x-y plane
     h = v @ rot
-    yaw = np.arctan2(h[:, 1], h[:, 0])
+    yaw = arctan2(h[:, 1], h[:, 0])
     wlh = np.asarray(wlh, np.float64).reshape(-1, 3)
     return np.column_stack([local, wlh[:, 1], wlh[:, 0], wlh[:, 2], yaw])
 

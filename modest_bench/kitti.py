@@ -30,6 +30,17 @@ def check_frame_id(frame_id: str, path=None) -> str:
     return frame_id
 
 
+def arctan2(y, x) -> np.ndarray:
+    """Element-wise ``atan2`` through libm, one value at a time, for the angles written to
+    label files. NumPy's AVX-512 ``arctan2`` loop (1.26) is skipped whenever its overlap
+    check sees the output buffer start right where an input's ends, and its last bit
+    differs from libm's for about a quarter of the values: ``np.arctan2`` gave results that
+    depended on where malloc put the output, so a rerun once wrote other last digits."""
+    y, x = np.broadcast_arrays(np.asarray(y, np.float64), np.asarray(x, np.float64))
+    flat = [math.atan2(a, b) for a, b in zip(y.ravel().tolist(), x.ravel().tolist())]
+    return np.array(flat, np.float64).reshape(y.shape)
+
+
 def _fmt(x: float) -> str:
     return repr(float(x))  # shortest string that parses back to the same float64
 
@@ -77,7 +88,7 @@ class Labels:
         ry = np.asarray(ry, np.float64).reshape(n)
         z = np.zeros(n)
         if alpha is None:
-            alpha = ry - np.arctan2(loc[:, 0], loc[:, 2]) if n else z.copy()
+            alpha = ry - arctan2(loc[:, 0], loc[:, 2]) if n else z.copy()
         return cls(
             types,
             z.copy() if truncated is None else np.asarray(truncated, np.float64),

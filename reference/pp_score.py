@@ -389,6 +389,8 @@ def compute_pp_scores(data, split: str = "train", radius: float = 0.3, workers: 
                 "frames": dict(old.get("frames", {})) if old else {},
                 "skipped": dict(old.get("skipped", {})) if old else {}, "complete": False}
     out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in out_dir.glob(".*.tmp*"):  # what a killed run's atomic writes left
+        stale.unlink(missing_ok=True)
     write_json(out_dir / MANIFEST, manifest)
 
     todo, skipped, reused = [], {}, 0

@@ -201,3 +201,39 @@ def test_a_disk_that_fills_up_mid_run_is_one_line_and_resumable(tiny_lyft_raw, s
     assert not (data / "meta.json").exists()  # nothing that looks finished
     leftovers = [p for p in data.rglob(".*.tmp*")]
     assert leftovers == [], leftovers[:3]
+
+
+# ----------------------------------------------------------------------------- row 13
+def test_label_angles_do_not_depend_on_where_numpy_puts_its_output():
+    """The cause of a rerun's other last digits: numpy's SIMD arctan2 is skipped when the
+    output buffer sits right after an input's, and the two paths differ in the last bit.
+    The converter's angles go through libm, value by value, whatever the layout."""
+    import math
+
+    from modest_bench.converters.kitti_writer import world_boxes_to_lidar
+    from modest_bench.kitti import Labels, arctan2
+
+    rng = np.random.default_rng(0)
+    n = 64
+    y, x = rng.normal(size=n) * 20, rng.normal(size=n) * 20
+    libm = np.array([math.atan2(a, b) for a, b in zip(y, x)])
+    big = np.empty(3 * n)
+    big[:n], big[n:2 * n] = y, x
+    adjacent = np.arctan2(big[:n], big[n:2 * n], out=big[2 * n:]).copy()
+    apart = np.arctan2(y.copy(), x.copy(), out=np.empty(n + 8)[4:4 + n]).copy()
+    if np.array_equal(adjacent, apart):
+        pytest.skip("this NumPy/CPU has one arctan2 path; the hazard cannot show here")
+    assert np.array_equal(arctan2(big[:n], big[n:2 * n]), libm)
+    assert np.array_equal(arctan2(y, x), libm)
+
+    loc = np.column_stack([y, np.zeros(n), np.abs(x) + 1])
+    lab = Labels.from_boxes(loc, np.ones((n, 3)), np.zeros(n))
+    assert np.array_equal(lab.alpha, -np.array([math.atan2(a, b) for a, b in loc[:, [0, 2]]]))
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    quat = np.column_stack([np.cos(yaw / 2), np.zeros(n), np.zeros(n), np.sin(yaw / 2)])
+    boxes = world_boxes_to_lidar(rng.normal(size=(n, 3)), np.ones((n, 3)), quat, np.eye(4))
+    from modest_bench.converters.kitti_writer import quaternion_matrix
+
+    heading = [quaternion_matrix(q)[:2, 0] for q in quat]
+    want = np.array([math.atan2(math.sin(math.atan2(s, c)), math.cos(math.atan2(s, c))) for c, s in heading])
+    assert np.array_equal(boxes[:, 6], want)
