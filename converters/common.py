@@ -275,7 +275,7 @@ def traversal_rows(kept: list, traversal: TraversalParams) -> list:
 def _prepare_out(out: Path, plan: dict, overwrite: bool) -> None:
     plan_path = out / PLAN_FILE
     # ours only when the plan convert writes first says so (a meta.json alone proves nothing)
-    if check_replaceable(out, PLAN_KIND, PLAN_FILE, what="converted dataset"):
+    if check_replaceable(out, PLAN_KIND, PLAN_FILE, what="converted dataset", legacy=_legacy_plan):
         if json.loads(plan_path.read_text()) == plan and not overwrite:
             return  # resume
         if not overwrite:
@@ -283,6 +283,11 @@ def _prepare_out(out: Path, plan: dict, overwrite: bool) -> None:
                               f"pass --overwrite to replace it")
         shutil.rmtree(out)
     write_json(out / PLAN_FILE, plan)
+
+
+def _legacy_plan(obj: dict) -> bool:
+    # plans of converter version 1 had no kind; these fields are the converter's own
+    return {"converter_version", "source", "split", "traversal", "frames"} <= set(obj)
 
 
 def _source_stat(job) -> list:

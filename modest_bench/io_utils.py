@@ -133,23 +133,26 @@ def read_text(path, what: str = "file", max_lines: int | None = None) -> str:
 OWNER_FILE = ".modest-bench.json"
 
 
-def owned(folder, kind: str, marker: str = OWNER_FILE) -> bool:
+def owned(folder, kind: str, marker: str = OWNER_FILE, legacy=None) -> bool:
     """True when ``folder/marker`` is a JSON object whose ``kind`` is ``kind``: the proof
     that modest-bench itself wrote the folder, which ``--overwrite`` needs (the one rule for
-    what any verb may delete)."""
+    what any verb may delete). ``legacy(obj)`` recognises the same marker as written before
+    it had a kind."""
     p = Path(folder) / marker
     try:
         obj = json.loads(p.read_text()) if p.is_file() else None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return False
-    return isinstance(obj, dict) and obj.get("kind") == kind
+    if not isinstance(obj, dict):
+        return False
+    return obj.get("kind") == kind or ("kind" not in obj and legacy is not None and bool(legacy(obj)))
 
 
 def mark_owned(folder, kind: str) -> None:
     write_json(Path(folder) / OWNER_FILE, {"kind": kind, "written_by": "modest-bench"})
 
 
-def check_replaceable(folder, kind: str, marker: str = OWNER_FILE, what: str = "folder") -> bool:
+def check_replaceable(folder, kind: str, marker: str = OWNER_FILE, what: str = "folder", legacy=None) -> bool:
     """Whether ``folder`` holds something to replace (False: absent or empty). Raises
     ConfigError when it holds files but not the marker of ``kind``."""
     from .errors import ConfigError
@@ -161,7 +164,7 @@ def check_replaceable(folder, kind: str, marker: str = OWNER_FILE, what: str = "
         raise ConfigError(f"{folder}: exists and is not a folder")
     if not any(folder.iterdir()):
         return False
-    if not owned(folder, kind, marker):
+    if not owned(folder, kind, marker, legacy):
         raise ConfigError(f"{folder}: not empty and not a {what} written by modest-bench "
                           f"(no {marker} of kind {kind!r}); refusing to delete it, choose another path")
     return True
@@ -193,7 +196,7 @@ def tmp_dir(path) -> Path:
 
 
 @contextmanager
-def atomic_dir(path, overwrite: bool = False, kind: str = "output", marker: str = OWNER_FILE):
+def atomic_dir(path, overwrite: bool = False, kind: str = "output", marker: str = OWNER_FILE, legacy=None):
     """Build a folder under a temporary name and rename it into place when complete.
 
     The folder gets the ownership marker of ``kind`` (unless ``marker`` names a file the
@@ -204,14 +207,14 @@ def atomic_dir(path, overwrite: bool = False, kind: str = "output", marker: str 
     path = Path(path)
     if path.exists() and not overwrite and (not path.is_dir() or any(path.iterdir())):
         raise ConfigError(f"{path}: exists; pass --overwrite to replace it")
-    check_replaceable(path, kind, marker)
+    check_replaceable(path, kind, marker, legacy=legacy)
     tmp = tmp_dir(path)
     try:
         if marker == OWNER_FILE:
             mark_owned(tmp, kind)
         yield tmp
         if path.exists():
-            check_replaceable(path, kind, marker)
+            check_replaceable(path, kind, marker, legacy=legacy)
             shutil.rmtree(path)
         os.replace(tmp, path)
     except BaseException:

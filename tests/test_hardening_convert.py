@@ -237,3 +237,21 @@ def test_label_angles_do_not_depend_on_where_numpy_puts_its_output():
     heading = [quaternion_matrix(q)[:2, 0] for q in quat]
     want = np.array([math.atan2(math.sin(math.atan2(s, c)), math.cos(math.atan2(s, c))) for c, s in heading])
     assert np.array_equal(boxes[:, 6], want)
+
+
+BOOKKEEPING = {".convert_last_run.json", ".convert_sources.json"}
+
+
+def tree_bytes(root: Path) -> dict:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name not in BOOKKEEPING}
+
+
+def test_identical_conversions_write_identical_bytes(tiny_lyft_raw, tiny_lyft_data, tmp_path, capsys):
+    """Two processes, two worker counts, one answer (the session dataset ran inline)."""
+    out = tmp_path / "data"
+    res = run_cli(["convert", "lyft", "--raw", tiny_lyft_raw, "--out", out, "--workers", "2", "--quiet"], capsys)
+    assert res.code == 0, res.err[-1500:]
+    a, b = tree_bytes(tiny_lyft_data), tree_bytes(out)
+    assert sorted(a) == sorted(b)
+    assert [k for k in a if a[k] != b[k]] == []

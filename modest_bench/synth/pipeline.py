@@ -56,7 +56,7 @@ def generate(out, preset: str = "tiny", fmt: str = "lyft", seed: int = 0, overwr
     replace = _check_out(out, overwrite)
     spec = SPECS[fmt]
     p = plan(cfg, fmt, seed)
-    with atomic_dir(out, overwrite=replace, kind=MARKER_KIND, marker=MARKER) as tmp:
+    with atomic_dir(out, overwrite=replace, kind=MARKER_KIND, marker=MARKER, legacy=_legacy_marker) as tmp:
         jobs, index, owner = [], [], []
         for seq in p.sequences:
             log_name = spec.log_name(seq, seq.scans[0].timestamp)
@@ -107,7 +107,13 @@ def _check_out(out: Path, overwrite: bool) -> bool:
         return True
     if not overwrite:
         raise ConfigError(f"{out}: folder is not empty (use --overwrite to replace a synthetic dataset)")
-    if not owned(out, MARKER_KIND, MARKER):
+    if not owned(out, MARKER_KIND, MARKER, _legacy_marker):
         raise ConfigError(f"{out}: not a modest-bench synthetic dataset (no {MARKER} of kind "
                           f"{MARKER_KIND!r}); refusing to overwrite it")
     return True
+
+
+def _legacy_marker(obj: dict) -> bool:
+    # synth.json before it had a kind: the generator signature and the full config
+    gen = obj.get("generator")
+    return isinstance(gen, str) and gen.startswith("modest-bench ") and gen.endswith(" synth") and "config" in obj
