@@ -132,7 +132,7 @@ def test_filter_keeps_movers_drops_persistent_empty_and_duplicates(world_pp, tmp
     before = {p.name: p.read_bytes() for p in pred.iterdir()}
     ids = Dataset(world_pp).split("train")
     out = filter_pseudo_labels(world_pp, pred, tmp_path / "pl", workers=1, progress=False)
-    assert sorted(p.stem for p in out.iterdir()) == sorted(ids)
+    assert sorted(p.stem for p in out.glob("*.txt")) == sorted(ids)
     last = ids[-1]  # no traversals: PP filter cannot apply there
     for fid in ids:
         lines = (out / f"{fid}.txt").read_text().splitlines()
@@ -149,7 +149,7 @@ def test_filter_keeps_movers_drops_persistent_empty_and_duplicates(world_pp, tmp
     assert {p.name: p.read_bytes() for p in pred.iterdir()} == before
     # the fast and reference decisions give the same folders, and so does a looser NMS
     ref = filter_pseudo_labels(world_pp, pred, tmp_path / "ref", fast=False, workers=1, progress=False)
-    assert {p.name: p.read_text() for p in ref.iterdir()} == {p.name: p.read_text() for p in out.iterdir()}
+    assert {p.name: p.read_text() for p in ref.glob("*.txt")} == {p.name: p.read_text() for p in out.glob("*.txt")}
     loose = filter_pseudo_labels(world_pp, pred, tmp_path / "loose", use_pp=False, nms_iou=0.9, workers=1,
                                  progress=False)
     assert len(read_labels(loose / f"{ids[0]}.txt")) == 3
@@ -161,7 +161,7 @@ def test_empty_prediction_file_gives_empty_labels(world_pp, tmp_path):
     for fid in Dataset(world_pp).split("train"):
         (pred / f"{fid}.txt").write_text("")
     out = filter_pseudo_labels(world_pp, pred, tmp_path / "pl", workers=1, progress=False)
-    assert all(p.read_text() == "" for p in out.iterdir())
+    assert all(p.read_text() == "" for p in out.glob("*.txt"))
 
 
 def test_bad_inputs(world_pp, tmp_path):

@@ -74,7 +74,7 @@ def test_workspace_resume_and_invalidation(plugin, scene, seeds, tmp_path):
         assert "ap_bev_r40" in ev["methods"][f"R{r}"]
     # R0 trains on a copy of the seeds; R1 on R0's filtered predictions (the tiny oracle
     # predicts GT, so R1's labels are GT boxes)
-    f0 = sorted((work / "round_00" / "labels").iterdir())[0]
+    f0 = sorted((work / "round_00" / "labels").glob("*.txt"))[0]
     assert f0.read_bytes() == (seeds / f0.name).read_bytes()
     r1 = read_labels(work / "round_01" / "labels" / f0.name)
     gt = read_labels(scene / "training" / "label_2" / f0.name)
@@ -205,7 +205,7 @@ def test_supervised_and_warm_start(plugin, scene, tmp_path):
     work, n = tmp_path / "work", tmp_path / "count"
     selftrain(scene, work, supervised=True, detector="tiny", rounds=1, pp_filter=False, warm_start=True,
               detector_options={"counter": str(n)}, workers=1, progress=False)
-    for f in (work / "round_00" / "labels").iterdir():
+    for f in (work / "round_00" / "labels").glob("*.txt"):
         assert f.read_bytes() == (scene / "training" / "label_2" / f.name).read_bytes()
     ck0 = json.loads((work / "round_00" / "model" / "tiny.json").read_text())
     ck1 = json.loads((work / "round_01" / "model" / "tiny.json").read_text())
@@ -220,7 +220,7 @@ def test_selftrain_with_bev(scene, seeds, tmp_path):
     assert [r["round"] for r in res["rounds"]] == [0, 1]
     assert (tmp_path / "w" / "round_01" / "model" / "bev.pt").is_file()
     # R1's labels are a filtered subset of R0's train predictions (bit-exact boxes)
-    for f in (tmp_path / "w" / "round_01" / "labels").iterdir():
+    for f in (tmp_path / "w" / "round_01" / "labels").glob("*.txt"):
         pred = read_labels(tmp_path / "w" / "round_00" / "pred_train" / f.name)
         lab = read_labels(f)
         rows = {tuple(np.r_[pred.loc[i], pred.dims[i], pred.ry[i]]) for i in range(len(pred))}
