@@ -10,6 +10,7 @@ before skipping it.
 from __future__ import annotations
 
 import io
+import math
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -21,7 +22,7 @@ import numpy as np
 from modest_bench.errors import ContractError
 from modest_bench.geometry import in_camera_fov, lidar_to_labels
 from modest_bench.io_utils import write_bytes
-from modest_bench.kitti import GT_CLASSES, Calib, Labels, read_labels, write_calib, write_labels, write_pose, write_velodyne
+from modest_bench.kitti import GT_CLASSES, Calib, Labels, arctan2, read_labels, write_calib, write_labels, write_pose, write_velodyne
 
 #: output folders under DATA/training, and the extension of each
 KINDS = {"velodyne": ".bin", "calib": ".txt", "pose": ".txt", "label_2": ".txt",
@@ -133,12 +134,13 @@ def world_boxes_to_lidar(centre, wlh, rotation, pose) -> np.ndarray:
     rot, t = pose[:3, :3], pose[:3, 3]
     local = (centre - t) @ rot  # R^T (c - t) for every row
     heading = np.array([quaternion_matrix(q)[:, 0] for q in np.asarray(rotation).reshape(-1, 4)])
-    yaw_w = np.arctan2(heading[:, 1], heading[:, 0])
+    yaw_w = arctan2(heading[:, 1], heading[:, 0])  # libm, whatever the memory layout
     up = rot[:, 2]  # the LiDAR z axis in world
-    c, s = np.cos(yaw_w), np.sin(yaw_w)
+    c = np.array([math.cos(a) for a in yaw_w.tolist()])
+    s = np.array([math.sin(a) for a in yaw_w.tolist()])
     v = np.column_stack([c, s, -(up[0] * c + up[1] * s) / up[2]])  # in the LiDAR x-y plane
     h = v @ rot
-    yaw = np.arctan2(h[:, 1], h[:, 0])
+    yaw = arctan2(h[:, 1], h[:, 0])
     wlh = np.asarray(wlh, np.float64).reshape(-1, 3)
     return np.column_stack([local, wlh[:, 1], wlh[:, 0], wlh[:, 2], yaw])
 
@@ -162,18 +164,33 @@ def image_kind(source: str | None) -> str:
 
 def write_image(path: Path, source: str | None, size) -> str:
     """Copy a PNG, re-encode any other image as PNG, or write a blank one of ``size``.
-    Returns "copied", "converted" or "blank"."""
+    Returns "copied", "converted" or "blank". A source that is not an image (or a ``.png``
+    that is no PNG) is a ContractError naming it: nothing unchecked lands in DATA."""
     if source and os.path.isfile(source):
-        if source.lower().endswith(".png"):
-            write_bytes(path, Path(source).read_bytes())
-            return "copied"
-        from PIL import Image
+        from PIL import Image, UnidentifiedImageError
 
         from modest_bench.io_utils import atomic_path
 
-        with Image.open(source) as img, atomic_path(path) as tmp:
-            img.convert("RGB").save(tmp, format="PNG")
-        return "converted"
+        png = source.lower().endswith(".png")
+        try:
+            if png:
+                data = Path(source).read_bytes()
+                with Image.open(io.BytesIO(data)) as img:
+                    if img.format != "PNG":
+                        raise ContractError(f"camera image is a {img.format}, not a PNG", source)
+                    img.verify()  # every chunk's CRC: a truncated or doctored file fails here
+                write_bytes(path, data)
+                return "copied"
+            with Image.open(source) as img, atomic_path(path) as tmp:
+                img.convert("RGB").save(tmp, format="PNG")
+            return "converted"
+        except (UnidentifiedImageError, SyntaxError, ValueError, EOFError) as e:
+            raise ContractError(f"camera image is not a readable image ({type(e).__name__}: {e})",
+                                source) from None
+        except OSError as e:  # PIL's truncated-file errors are OSErrors without errno
+            if e.errno is not None:
+                raise
+            raise ContractError(f"camera image is not a readable image ({e})", source) from None
     write_bytes(path, blank_png(*size))
     return "blank"
 
@@ -208,9 +225,11 @@ def convert_frame(job: FrameJob, root: str) -> dict:
     if len(scan) != job.expected_points:
         raise ContractError(f"frame {job.id}: expected {job.expected_points} points, read {len(scan)}",
                             job.lidar_path)
-    if not np.all(np.isfinite(scan[:, :3])):
-        bad = int(np.flatnonzero(~np.all(np.isfinite(scan[:, :3]), axis=1))[0])
-        raise ContractError(f"frame {job.id}: point {bad} has non-finite coordinates", job.lidar_path)
+    finite = np.isfinite(scan[:, :4])
+    if not finite.all():  # intensity too: DATA holds only finite numbers
+        bad = int(np.flatnonzero(~finite.all(axis=1))[0])
+        what = "coordinates" if not finite[bad, :3].all() else "intensity"
+        raise ContractError(f"frame {job.id}: point {bad} has non-finite {what}", job.lidar_path)
     points = np.empty((len(scan), 4), np.float32)
     points[:, :3] = scan[:, :3].astype(np.float64) @ np.asarray(job.sensor_rotation).T
     points[:, 3] = scan[:, 3]

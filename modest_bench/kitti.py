@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ContractError
-from .io_utils import write_bytes, write_text
+from .io_utils import read_text, write_bytes, write_text
 
 #: KITTI classes kept as ground truth, and the grouped class of each source category.
 GT_CLASSES = ("Car", "Truck", "Pedestrian", "Cyclist")
@@ -28,6 +28,17 @@ def check_frame_id(frame_id: str, path=None) -> str:
     if not isinstance(frame_id, str) or not FRAME_ID_RE.match(frame_id):
         raise ContractError(f"frame id {frame_id!r} must match [0-9A-Za-z_-]+", path)
     return frame_id
+
+
+def arctan2(y, x) -> np.ndarray:
+    """Element-wise ``atan2`` through libm, one value at a time, for the angles written to
+    label files. NumPy's AVX-512 ``arctan2`` loop (1.26) is skipped whenever its overlap
+    check sees the output buffer start right where an input's ends, and its last bit
+    differs from libm's for about a quarter of the values: ``np.arctan2`` gave results that
+    depended on where malloc put the output, so a rerun once wrote other last digits."""
+    y, x = np.broadcast_arrays(np.asarray(y, np.float64), np.asarray(x, np.float64))
+    flat = [math.atan2(a, b) for a, b in zip(y.ravel().tolist(), x.ravel().tolist())]
+    return np.array(flat, np.float64).reshape(y.shape)
 
 
 def _fmt(x: float) -> str:
@@ -77,7 +88,7 @@ class Labels:
         ry = np.asarray(ry, np.float64).reshape(n)
         z = np.zeros(n)
         if alpha is None:
-            alpha = ry - np.arctan2(loc[:, 0], loc[:, 2]) if n else z.copy()
+            alpha = ry - arctan2(loc[:, 0], loc[:, 2]) if n else z.copy()
         return cls(
             types,
             z.copy() if truncated is None else np.asarray(truncated, np.float64),
@@ -182,8 +193,7 @@ def read_labels(path, types=None, require_score=False, validate=True) -> Labels:
     path = Path(path)
     if not path.is_file():
         raise ContractError("label file is missing", path)
-    with open(path) as f:
-        return parse_label_lines(f, path, types, require_score, validate)
+    return parse_label_lines(read_text(path, "label file").splitlines(), path, types, require_score, validate)
 
 
 def write_labels(path, labels: Labels) -> None:
@@ -247,29 +257,28 @@ def read_calib(path) -> Calib:
     if not path.is_file():
         raise ContractError("calib file is missing", path)
     found = {}
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            if ":" not in line:
-                raise ContractError("expected 'KEY: numbers'", path, lineno)
-            key, rest = line.split(":", 1)
-            key = key.strip()
-            if key == "Tr_velo_cam":  # KITTI tracking spelling
-                key = "Tr_velo_to_cam"
-            if key == "Tr_imu_velo":
-                key = "Tr_imu_to_velo"
-            if key not in Calib._SHAPES:
-                continue
-            try:
-                vals = np.array([float(v) for v in rest.split()])
-            except ValueError:
-                raise ContractError(f"{key} has a non-number", path, lineno) from None
-            shape = Calib._SHAPES[key]
-            if vals.size != shape[0] * shape[1] or not np.all(np.isfinite(vals)):
-                raise ContractError(f"{key} needs {shape[0] * shape[1]} finite numbers, "
-                                    f"got {vals.size}", path, lineno)
-            found[key] = vals.reshape(shape)
+    for lineno, line in enumerate(read_text(path, "calib file").splitlines(), 1):
+        if not line.strip():
+            continue
+        if ":" not in line:
+            raise ContractError("expected 'KEY: numbers'", path, lineno)
+        key, rest = line.split(":", 1)
+        key = key.strip()
+        if key == "Tr_velo_cam":  # KITTI tracking spelling
+            key = "Tr_velo_to_cam"
+        if key == "Tr_imu_velo":
+            key = "Tr_imu_to_velo"
+        if key not in Calib._SHAPES:
+            continue
+        try:
+            vals = np.array([float(v) for v in rest.split()])
+        except ValueError:
+            raise ContractError(f"{key} has a non-number", path, lineno) from None
+        shape = Calib._SHAPES[key]
+        if vals.size != shape[0] * shape[1] or not np.all(np.isfinite(vals)):
+            raise ContractError(f"{key} needs {shape[0] * shape[1]} finite numbers, "
+                                f"got {vals.size}", path, lineno)
+        found[key] = vals.reshape(shape)
     for key in ("P2", "Tr_velo_to_cam"):
         if key not in found:
             raise ContractError(f"{key} is missing", path)
@@ -308,7 +317,7 @@ def read_pose(path) -> np.ndarray:
     if not path.is_file():
         raise ContractError("pose file is missing", path)
     try:
-        vals = np.array([float(v) for v in path.read_text().split()])
+        vals = np.array([float(v) for v in read_text(path, "pose file").split()])
     except ValueError:
         raise ContractError("pose has a non-number", path) from None
     if vals.size != 16 or not np.all(np.isfinite(vals)):
