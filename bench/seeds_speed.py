@@ -42,16 +42,12 @@ def baseline_seeds(points, tau, calib, image_size, params):
     from sklearn.cluster import DBSCAN
     from sklearn.neighbors import kneighbors_graph, radius_neighbors_graph
 
-    from modest_bench.reference import filters, ground
-    from modest_bench.reference.seeds import boxes_from_clusters
+    from modest_bench.reference import filters
+    from modest_bench.reference.seeds import boxes_from_clusters, ground_and_clustered
 
     p = params
     pts = np.asarray(points, np.float64)[:, :3]
-    plane = ground.fit_ground_plane(pts, z_max=p.ground_z_max, radius=p.ground_radius,
-                                    iterations=p.ground_iterations, threshold=p.ground_threshold,
-                                    seed=p.seed, fast=False)
-    h = ground.height_above_plane(pts, plane)
-    above = h >= p.ground_margin
+    plane, h, above = ground_and_clustered(pts, p, fast=False)
     obj, obj_h = pts[above], h[above]
     obj_tau = np.asarray(tau, np.float64)[above] if tau is not None else None
     knn = kneighbors_graph(obj, n_neighbors=p.knn)
@@ -67,7 +63,7 @@ def baseline_seeds(points, tau, calib, image_size, params):
     g = sp.csr_matrix((w, g.indices, g.indptr), shape=g.shape)
     labels = DBSCAN(eps=p.eps, min_samples=p.min_samples, metric="precomputed").fit(g).labels_
     # from here on the same steps as ours, with the Python-loop box fitting
-    boxes, _ = boxes_from_clusters(obj, obj_h, obj_tau, labels, plane, p, fast=False)
+    boxes, _ = boxes_from_clusters(obj, obj_h, obj_tau, labels, plane, p, fast=False, scan=pts)
     if p.fov and len(boxes):
         boxes = boxes[filters.fov_mask(boxes, calib, image_size)]
     return boxes

@@ -54,9 +54,11 @@ def findings(test: dict, quality: dict, rounds: int) -> list[tuple[str, bool, st
 
 
 def round_curve(work: Path, metric="ap_bev_r40", iou="0.25", rng="0-80") -> list[float]:
+    from .rounds import RoundDir
+
     ys = []
-    for d in sorted(Path(work).glob("round_*")):
-        ev = d / "eval.json"
+    for rd in RoundDir.all(work):
+        ev = rd.eval_json
         if not ev.is_file():
             break
         res = json.loads(ev.read_text())
@@ -68,16 +70,17 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
     """Evaluate the demo's label sets and detections and write ``out/report.md`` + PNGs."""
     from . import plots
     from .evaluation import evaluate
-    from .reference.pseudo_labels import filter_pseudo_labels
+    from .rounds import RoundDir
+    from .selftrain import handed_on_labels
 
     out, work = Path(out), Path(work)
     ds = Dataset(data)
     k = rounds
-    detections = {"MODEST-PP (R0)": work / "modest-pp" / "round_00" / "pred_test",
-                  "MODEST (R0)": work / "modest" / "round_00" / "pred_test"}
+    detections = {"MODEST-PP (R0)": RoundDir(work / "modest-pp", 0).pred_test,
+                  "MODEST (R0)": RoundDir(work / "modest", 0).pred_test}
     if k > 0:
-        detections[f"MODEST (R{k})"] = work / "modest" / f"round_{k:02d}" / "pred_test"
-    detections["Supervised"] = work / "supervised" / "round_00" / "pred_test"
+        detections[f"MODEST (R{k})"] = RoundDir(work / "modest", k).pred_test
+    detections["Supervised"] = RoundDir(work / "supervised", 0).pred_test
     test = evaluate({n: str(p) for n, p in detections.items()}, data=str(data), split="test")
     write_json(out / "eval_test.json", test)
 
@@ -87,16 +90,8 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
     frames = Dataset(view).split("train")
     labels = {"MODEST-PP seeds": seeds["modest-pp"], "MODEST seeds": seeds["modest"]}
     for r in sorted({0, k}):
-        nxt = work / "modest" / f"round_{r + 1:02d}" / "labels"
-        if nxt.is_dir():  # what selftrain itself handed on to the next round
-            labels[f"after R{r}"] = nxt
-            continue
-        # the last round's pseudo-labels, filtered with the settings selftrain used
-        options = json.loads((work / "modest" / "selftrain.json").read_text()).get("filter_options", {})
-        pl = out / "pseudo_labels" / f"after_R{r}"
-        filter_pseudo_labels(view, work / "modest" / f"round_{r:02d}" / "pred_train", pl, split="train",
-                             overwrite=True, progress=False, **options)
-        labels[f"after R{r}"] = pl
+        # what selftrain hands on (or, after its last round, would hand on) to the next round
+        labels[f"after R{r}"] = handed_on_labels(work / "modest", r, out / "pseudo_labels" / f"after_R{r}")
     quality = evaluate({n: str(p) for n, p in labels.items()}, data=str(data), split="train", frames=frames)
     write_json(out / "eval_labels_train.json", quality)
 
@@ -112,7 +107,7 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
     for fid in by_gt:
         png = figs / f"bev_{fid}.png"
         plots.plot_bev(ds, fid, png, label_dirs={"seeds": seeds["modest"],
-                                                  "detections": work / "modest" / f"round_{k:02d}" / "pred_train"})
+                                                  "detections": RoundDir(work / "modest", k).pred_train})
         bev.append(png)
 
     claims = findings(test, quality, k)

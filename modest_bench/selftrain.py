@@ -1,42 +1,52 @@
 """Self-training (MODEST, Sec. 3.3): R0 trains a detector on the seed labels; each
 following round takes the previous round's predictions on the train split, keeps the
-boxes that pass the PP-percentile filter (+ empty-box removal + NMS), and retrains on
-them (from scratch, as in the paper, unless ``warm_start``). Every round predicts on the
-test split and is evaluated.
+boxes that pass the PP-percentile filter (+ empty-box removal, NMS and the camera-view
+filter), and retrains on them (from scratch, as in the paper, unless ``warm_start``).
+Every round predicts on the test split and is evaluated.
 
-Workspace (DESIGN.md)::
+Each round is four steps (:func:`selftrain`): its labels come from a *label source*
+(:mod:`modest_bench.rounds`: the seed folder for R0, :class:`~modest_bench.rounds.PseudoLabels`
+after), then train, predict (self-training frames and test), eval.
+
+Workspace (DESIGN.md; :class:`~modest_bench.rounds.RoundDir` owns the layout)::
 
     WORK/round_XX/labels/       training labels of the round (R0: a copy of the seeds)
     WORK/round_XX/model/        checkpoint(s)
-    WORK/round_XX/pred_train/   predictions on train (-> next round's labels)
+    WORK/round_XX/pred_train/   predictions on the self-training frames (-> next round's labels)
     WORK/round_XX/pred_test/    predictions on test
     WORK/round_XX/eval.json     the evaluator's result on pred_test
     WORK/round_XX/DONE          written last: hashes of the round's inputs and outputs
-    WORK/summary.md, WORK/ap_vs_round.png
+    WORK/selftrain.json, WORK/summary.md, WORK/ap_vs_round.png
 
-The detectors and the filter read ``WORK/data``: DATA through symlinks, with the train split
-restricted to the frames that have R0 labels.
+The detectors and the filter read ``WORK/data``: DATA through symlinks, with the train
+split restricted to the self-training frames -- by default the frames that have R0
+labels; with ``train_scenes`` the frames of that fraction of the train scenes, and R0
+then trains on ``WORK/data_r0`` (train split: the frames with R0 labels).
 
-Resuming: a round whose ``DONE`` matches its inputs (labels, data meta and splits, detector
-config, seed, warm start and filter settings) is skipped; the first round that does not
-match is recomputed, and so is every round after it.
+Resuming: a round whose ``DONE`` matches its inputs (its label source's config, the
+frames, data meta and splits, detector config, seed, warm start) is skipped; the first
+round that does not match is recomputed, and so is every round after it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
 import shutil
 import time
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
 from tqdm.auto import tqdm
 
 from .dataset import Dataset
 from .errors import ConfigError, ContractError, ModestBenchError, WorkError
-from .io_utils import atomic_dir, write_json, write_text
+from .io_utils import write_json, write_text
+from .rounds import FolderLabels, PseudoLabels, RoundDir, label_source_from_config
+from .subsets import scene_subset
 
 DONE_VERSION = 1
 
@@ -98,17 +108,6 @@ def _step(r: int, step: str):
         raise
 
 
-def _copy_labels(src: Path, dst: Path, frames) -> None:
-    if not src.is_dir():
-        raise ContractError("label folder is missing", src)
-    with atomic_dir(dst, overwrite=True) as tmp:
-        for f in frames:
-            p = src / f"{f}.txt"
-            if not p.is_file():
-                raise ContractError(f"frame {f}: label file is missing", p)
-            shutil.copyfile(p, tmp / f"{f}.txt")
-
-
 def _read_done(path: Path) -> dict | None:
     try:
         d = json.loads(path.read_text())
@@ -147,10 +146,29 @@ def _default_protocol(ds: Dataset) -> str:
 
 
 # ----------------------------------------------------------------------------- main loop
+@dataclass
+class _Context:
+    """What every round step of one :func:`selftrain` run shares."""
+
+    work: Path
+    data: Path            # WORK/data: train split = the self-training frames
+    r0_data: Path         # the view R0 trains on: train split = the frames with R0 labels
+    train_frames: list    # self-training frames (R0 predicts on them, rounds >= 1 train on them)
+    r0_frames: list       # frames with R0 labels
+    test_frames: list
+    det: object
+    protocol: object
+    workers: int | None
+    executor: str
+    ray_address: str | None
+    progress: bool
+
+
 def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, supervised: bool = False,
               pp_filter: bool = True, warm_start: bool = False, seed: int = 0, detector_options: dict | None = None,
               workers: int | None = None, executor: str = "local", ray_address: str | None = None,
-              protocol=None, filter_options: dict | None = None, progress: bool = True) -> dict:
+              protocol=None, filter_options: dict | None = None, progress: bool = True,
+              label_source: PseudoLabels | None = None, train_scenes: float | None = None) -> dict:
     """Run (or resume) R0..R``rounds`` of self-training in ``work``.
 
     Parameters
@@ -160,10 +178,9 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
     work : path
         The workspace; reused rounds are those whose ``DONE`` matches.
     seeds : path, optional
-        R0's training labels, ``ID.txt`` per train frame. Train frames without a file (the
-        seed generator skips frames without traversals) are left out of every round: the
-        detectors see ``WORK/data``, a symlinked view of DATA whose train split lists only
-        the seeded frames. Required unless ``supervised``.
+        R0's training labels, ``ID.txt`` per train frame. R0 trains on the train frames
+        that have a file (the seed generator skips frames without traversals). Required
+        unless ``supervised``.
     detector : str or detector object
         A registered name (``bev``, ``openpcdet``, ``command``, plug-ins) or an instance.
     rounds : int
@@ -183,9 +200,17 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
     protocol : optional
         Evaluation protocol (default: ``modest-nuscenes`` for nuScenes data, else ``modest-lyft``).
     filter_options : dict, optional
-        Extra keyword options of ``filter_pseudo_labels`` (percentile, gamma, nms_iou, min_score).
-        ``min_score`` defaults to the detector's ``pseudo_label_min_score`` attribute (bev: 0.3;
-        0 when absent).
+        Fields of :class:`~modest_bench.rounds.PseudoLabels` (percentile, gamma, nms_iou,
+        min_score, fov). ``min_score`` defaults to the detector's ``pseudo_label_min_score``
+        attribute (bev: 0.3; 0 when absent).
+    label_source : PseudoLabels, optional
+        Where rounds >= 1 take their labels from, instead of ``pp_filter`` + ``filter_options``.
+    train_scenes : float in (0, 1], optional
+        Self-train over this fraction of DATA's train scenes, every frame of them
+        (:func:`~modest_bench.subsets.scene_subset`; 1.0: the whole train split): R0
+        predicts on them and every later round trains on them, whichever frames the
+        seeds cover (paper Table 8: seeds from 5% of the scenes, self-training over
+        100%). None (default): the frames that have R0 labels.
 
     Returns
     -------
@@ -200,6 +225,8 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
         raise ConfigError("selftrain: give either seeds or supervised=True, not both")
     if not supervised and seeds is None:
         raise ConfigError("selftrain: seed labels are missing (pass seeds, or supervised=True to train on GT)")
+    if label_source is not None and (filter_options or not pp_filter):
+        raise ConfigError("selftrain: give either label_source or pp_filter/filter_options, not both")
     source_ds = Dataset(data)
     all_train, test_frames = source_ds.split("train"), source_ds.split("test")
     if not all_train or not test_frames:
@@ -210,100 +237,128 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
         src = source_ds.root / "training" / "label_2" if supervised else Path(seeds)
         if not src.is_dir():
             raise ContractError("seed label folder is missing", src)
-        # seeds exist only where the PP score could be computed (frames with traversals);
-        # self-training uses exactly those train frames, as MODEST does
-        train_frames = [f for f in all_train if (src / f"{f}.txt").is_file()]
-        if supervised and len(train_frames) != len(all_train):
-            f = next(f for f in all_train if f not in set(train_frames))
+        r0_source = FolderLabels(src, "supervised" if supervised else "seeds")
+        # seeds exist only where the PP score could be computed (frames with traversals)
+        r0_frames = [f for f in all_train if (src / f"{f}.txt").is_file()]
+        if supervised and len(r0_frames) != len(all_train):
+            f = next(f for f in all_train if f not in set(r0_frames))
             raise ContractError(f"frame {f}: label file is missing", src / f"{f}.txt")
-        if not train_frames:
+        if not r0_frames:
             raise ContractError(f"no label file for any of the {len(all_train)} train frames", src)
-        r0_hash = hash_label_dir(src, train_frames)
+        r0_config = r0_source.config(r0_frames)
+    # self-training frames: as MODEST does, the seeded frames, unless a scene fraction is given
+    train_frames = r0_frames if train_scenes is None else scene_subset(source_ds, all_train, train_scenes)
     work.mkdir(parents=True, exist_ok=True)
-    ds = Dataset(_data_view(source_ds, work / "data", train_frames, test_frames))
+    view = _data_view(source_ds, work / "data", train_frames, test_frames)
+    r0_view = view if r0_frames == train_frames else _data_view(source_ds, work / "data_r0", r0_frames,
+                                                                   test_frames)
     det = detector if hasattr(detector, "train") else get_detector(detector, **(detector_options or {}))
     if warm_start and not supports_init_checkpoint(det):
         raise ConfigError(f"detector {getattr(det, 'name', det)!r} cannot warm-start (its train() takes no "
                           "init_checkpoint)")
+    if label_source is None:
+        # a detector's scores need not be calibrated like PointRCNN's: it may name the score
+        # below which its predictions are too unreliable to become pseudo-labels
+        options = {"min_score": float(getattr(det, "pseudo_label_min_score", 0.0)), **(filter_options or {})}
+        label_source = PseudoLabels.from_options(pp_filter, **options)
+    ctx = _Context(work, view, r0_view, train_frames, r0_frames, test_frames, det,
+                   protocol or _default_protocol(source_ds), workers, executor, ray_address, progress)
     det_hash = _hash_json(detector_config(det))
-    data_hash = hash_data(ds, pp_filter and rounds > 0)
-    protocol = protocol or _default_protocol(ds)
-    # a detector's scores need not be calibrated like PointRCNN's: it may name the score
-    # below which its predictions are too unreliable to become pseudo-labels
-    filter_options = {"min_score": float(getattr(det, "pseudo_label_min_score", 0.0)), **(filter_options or {})}
+    data_hash = hash_data(Dataset(view), label_source.needs_pp and rounds > 0)
     write_json(work / "selftrain.json", {"data": str(source_ds.root.resolve()),
                                          "seeds": None if seeds is None else str(seeds),
-                                         "train_frames": len(train_frames), "train_frames_in_data": len(all_train),
-                                         "supervised": supervised, "rounds": rounds, "pp_filter": pp_filter,
+                                         "r0_frames": len(r0_frames), "train_frames": len(train_frames),
+                                         "train_frames_in_data": len(all_train), "train_scenes": train_scenes,
+                                         "supervised": supervised, "rounds": rounds,
                                          "warm_start": warm_start, "seed": seed, "detector": detector_config(det),
-                                         "filter_options": filter_options, "protocol": str(protocol)})
+                                         "label_source": {"kind": label_source.kind,
+                                                          **dataclasses.asdict(label_source)},
+                                         "protocol": str(ctx.protocol)})
 
     results, prev, invalid = [], None, False
     bar = tqdm(range(rounds + 1), desc="selftrain", unit="round", disable=not progress, leave=False)
     for r in bar:
-        rd = work / f"round_{r:02d}"
-        # what this round is made of; labels come from seeds (R0) or the previous round
-        source = ({"kind": "supervised" if supervised else "seeds", "labels": r0_hash} if r == 0 else
-                  {"kind": "pseudo", "pred_train": prev["outputs"]["pred_train"], "pp_filter": pp_filter,
-                   "filter_options": filter_options})
-        inputs = {"source": source, "data": data_hash, "detector": det_hash, "seed": int(seed),
-                  "warm_start": bool(warm_start) and r > 0,
+        rd = RoundDir(work, r)
+        source = r0_source if r == 0 else label_source
+        inputs = {"source": r0_config if r == 0 else label_source.config(prev["outputs"]["pred_train"]),
+                  "frames": _hash_json([r0_frames, train_frames]), "data": data_hash, "detector": det_hash,
+                  "seed": int(seed), "warm_start": bool(warm_start) and r > 0,
                   "init": prev["outputs"]["model"] if warm_start and r > 0 else None,
-                  "protocol": _hash_json(str(protocol))}
-        done = _read_done(rd / "DONE")
-        if not invalid and done is not None and done.get("inputs") == inputs and _outputs_intact(rd, done):
+                  "protocol": _hash_json(str(ctx.protocol))}
+        done = _read_done(rd.done)
+        if not invalid and done is not None and done.get("inputs") == inputs and _outputs_intact(rd.path, done):
             prev = done
-            results.append({"round": r, "skipped": True, "seconds": 0.0,
-                            "eval": json.loads((rd / "eval.json").read_text())})
+            results.append({"round": r, "skipped": True, "seconds": 0.0, "eval": json.loads(rd.eval_json.read_text())})
             continue
         invalid = True  # this round is recomputed, so every later one is too
-        for later in sorted(work.glob("round_*")):
-            if later.name >= rd.name and (later / "DONE").exists():
-                (later / "DONE").unlink()
+        for later in RoundDir.all(work):
+            if later.round >= r and later.done.exists():
+                later.done.unlink()
         t0 = time.perf_counter()
         bar.set_postfix(round=r)
         with _step(r, "labels"):
-            if r == 0:
-                _copy_labels(src, rd / "labels", train_frames)
-            else:
-                from .reference.pseudo_labels import filter_pseudo_labels
-
-                filter_pseudo_labels(ds.root, work / f"round_{r - 1:02d}" / "pred_train", rd / "labels",
-                                     split="train", use_pp=pp_filter, workers=workers, executor=executor,
-                                     ray_address=ray_address, overwrite=True, progress=progress, **filter_options)
-        with _step(r, "train"):
-            kwargs = {}
-            if warm_start and r > 0:
-                kwargs["init_checkpoint"] = work / prev["checkpoint"]
-            if (rd / "model").exists():
-                shutil.rmtree(rd / "model")
-            ckpt = det.train(ds.root, "train", rd / "labels", rd / "model", seed, **kwargs)
-            if ckpt is None or not Path(ckpt).exists():
-                raise WorkError(f"detector returned checkpoint {ckpt!r}, which does not exist")
-        for split, frames in (("train", train_frames), ("test", test_frames)):
-            with _step(r, f"predict {split}"):
-                out = rd / f"pred_{split}"
-                det.predict(ds.root, split, ckpt, out)
-                _check_predictions(out, frames, det)
-        with _step(r, "eval"):
-            from .evaluation import evaluate
-
-            result = evaluate({f"R{r}": rd / "pred_test"}, data=ds.root, split="test", protocol=protocol)
-            write_json(rd / "eval.json", result)
+            source.make(ctx, r, rd.labels)
+        ckpt = _train_step(ctx, rd, warm_start and r > 0, prev, seed)
+        _predict_step(ctx, rd, ckpt)
+        result = _eval_step(ctx, rd)
         ckpt = Path(ckpt).resolve()
         done = {"version": DONE_VERSION, "round": r, "inputs": inputs,
-                "labels": hash_label_dir(rd / "labels", train_frames),
+                "labels": hash_label_dir(rd.labels, r0_frames if r == 0 else train_frames),
                 "checkpoint": str(ckpt.relative_to(work.resolve())) if ckpt.is_relative_to(work.resolve()) else str(ckpt),
-                "outputs": {"model": _hash_file_or_dir(ckpt), "pred_train": hash_label_dir(rd / "pred_train", train_frames),
-                            "pred_test": hash_label_dir(rd / "pred_test", test_frames)},
+                "outputs": {"model": _hash_file_or_dir(ckpt), "pred_train": hash_label_dir(rd.pred_train, train_frames),
+                            "pred_test": hash_label_dir(rd.pred_test, test_frames)},
                 "seconds": round(time.perf_counter() - t0, 3)}
-        write_json(rd / "DONE", done)
+        write_json(rd.done, done)
         prev = done
         results.append({"round": r, "skipped": False, "seconds": done["seconds"], "eval": result})
         write_summary(work)
     bar.close()
     summary = write_summary(work)
     return {"work": work, "rounds": results, "summary": summary}
+
+
+def _train_step(ctx: _Context, rd: RoundDir, warm: bool, prev: dict | None, seed: int) -> Path:
+    """Train the round's model on its labels (R0 on the frames that have R0 labels)."""
+    with _step(rd.round, "train"):
+        kwargs = {"init_checkpoint": ctx.work / prev["checkpoint"]} if warm else {}
+        if rd.model.exists():
+            shutil.rmtree(rd.model)
+        data = ctx.r0_data if rd.round == 0 else ctx.data
+        ckpt = ctx.det.train(data, "train", rd.labels, rd.model, seed, **kwargs)
+        if ckpt is None or not Path(ckpt).exists():
+            raise WorkError(f"detector returned checkpoint {ckpt!r}, which does not exist")
+    return Path(ckpt)
+
+
+def _predict_step(ctx: _Context, rd: RoundDir, ckpt: Path) -> None:
+    """Predict on the self-training frames (the next round's labels) and on test."""
+    for split, frames in (("train", ctx.train_frames), ("test", ctx.test_frames)):
+        with _step(rd.round, f"predict {split}"):
+            ctx.det.predict(ctx.data, split, ckpt, rd.pred(split))
+            _check_predictions(rd.pred(split), frames, ctx.det)
+
+
+def _eval_step(ctx: _Context, rd: RoundDir) -> dict:
+    with _step(rd.round, "eval"):
+        from .evaluation import evaluate
+
+        result = evaluate({f"R{rd.round}": rd.pred_test}, data=ctx.data, split="test", protocol=ctx.protocol)
+        write_json(rd.eval_json, result)
+    return result
+
+
+def handed_on_labels(work, r: int, out) -> Path:
+    """The labels round ``r``'s train predictions hand on: ``round_{r+1}/labels`` when that
+    round has run, else the same label source (``selftrain.json``) applied into ``out``."""
+    work = Path(work)
+    nxt = RoundDir(work, r + 1)
+    if nxt.done.is_file() and nxt.labels.is_dir():
+        return nxt.labels
+    cfg = json.loads((work / "selftrain.json").read_text())
+    source = label_source_from_config(cfg["label_source"])
+    ctx = _Context(work, work / "data", work / "data", [], [], [], None, None, None, "local", None, False)
+    source.make(ctx, r + 1, Path(out), pred_dir=RoundDir(work, r).pred_train)
+    return Path(out)
 
 
 def _outputs_intact(rd: Path, done: dict) -> bool:
@@ -328,11 +383,11 @@ RANGES = ("0-30", "30-50", "50-80", "0-80")
 
 def _round_results(work: Path) -> list[tuple[int, dict]]:
     out = []
-    for d in sorted(Path(work).glob("round_*")):
-        if not (d / "DONE").is_file() or not (d / "eval.json").is_file():
+    for rd in RoundDir.all(work):
+        if not rd.done.is_file() or not rd.eval_json.is_file():
             continue
-        res = json.loads((d / "eval.json").read_text())
-        out.append((int(d.name.split("_")[1]), next(iter(res["methods"].values()))))
+        res = json.loads(rd.eval_json.read_text())
+        out.append((rd.round, next(iter(res["methods"].values()))))
     return out
 
 

@@ -44,7 +44,7 @@ from modest_bench.dataset import Dataset, Traversal
 from modest_bench.errors import ContractError, DataError
 
 __all__ = ["Scan", "read_scan", "load_scan", "scan_to_world", "aggregate_traversal", "ScanCache", "RadiusIndex",
-           "query_order"]
+           "query_order", "ego_mask", "without_ego"]
 
 #: a grid spans at most this many cells an axis (the query order packs 21 bits an axis)
 _AXIS_CELLS = (1 << 21) - 3
@@ -179,8 +179,25 @@ def scan_to_world(xyz: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return out
 
 
+def ego_mask(points, ego_box) -> np.ndarray:
+    """(N,) bool: the points *outside* the ego vehicle's box ``(x0, x1, y0, y1)``, LiDAR
+    frame, x in [x0, x1) and y in [y0, y1) being the car's own returns (nuScenes' roof
+    LiDAR sees the car; the authors drop them from every traversal scan)."""
+    x0, x1, y0, y1 = ego_box
+    pts = np.asarray(points)
+    return ~((pts[:, 0] >= x0) & (pts[:, 0] < x1) & (pts[:, 1] >= y0) & (pts[:, 1] < y1))
+
+
+def without_ego(scan: Scan, ego_box) -> Scan:
+    """The scan without the ego vehicle's points (bounds kept: still an enclosing box)."""
+    if ego_box is None:
+        return scan
+    keep = ego_mask(scan.points, ego_box)
+    return scan if keep.all() else Scan(np.ascontiguousarray(scan.points[keep]), scan.pose, scan.lo, scan.hi)
+
+
 def aggregate_traversal(data: Dataset, origin_id: str, traversal: Traversal,
-                        origin_pose: np.ndarray | None = None) -> np.ndarray:
+                        origin_pose: np.ndarray | None = None, ego_box=None) -> np.ndarray:
     """The reference aggregation: one traversal as a single cloud in the origin's frame.
 
     Parameters
@@ -192,6 +209,8 @@ def aggregate_traversal(data: Dataset, origin_id: str, traversal: Traversal,
         ``sequence`` and the ``frames`` (scan ids) that make it up.
     origin_pose : ndarray of shape (4, 4), optional
         The origin's LiDAR-to-world pose, if already read.
+    ego_box : (x0, x1, y0, y1) or None
+        Drop each scan's points in this LiDAR-frame box first (:func:`ego_mask`).
 
     Returns
     -------
@@ -204,6 +223,8 @@ def aggregate_traversal(data: Dataset, origin_id: str, traversal: Traversal,
     parts = []
     for fid in traversal.frames:
         xyz, pose = load_scan(data, fid, f"traversal {traversal.sequence} of frame {origin_id}")
+        if ego_box is not None:
+            xyz = xyz[ego_mask(xyz, ego_box)]
         # scan LiDAR -> world -> origin LiDAR, as one rigid transform
         m = world_to_origin @ pose
         parts.append(np.asarray(xyz, np.float64) @ m[:3, :3].T + m[:3, 3])

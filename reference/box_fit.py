@@ -22,6 +22,11 @@ highest score (the first one on ties) gives the rectangle ``[c1_min, c1_max] x
 below the box centre (MODEST extends every seed down to the road) to the highest
 point. The longer side is ``l``; ``yaw`` is its heading.
 
+Seed bottoms: the fitter's bottom is ``min(plane below the centre, lowest cluster
+point)``. The authors' code instead takes the lowest point of the *whole scan*
+(ground included) strictly inside the box's footprint; :func:`footprint_bottoms` and
+:func:`with_bottoms` do that, and the seeds use it by default (``box_bottom="scan"``).
+
 Both paths perform the same floating-point operations in the same order (sums run
 sequentially, as a loop does), so they choose the same angle even on exact ties --
 e.g. the perfectly symmetric point sets of hand-made tests -- and return identical
@@ -244,3 +249,66 @@ def fit_boxes(points, members, plane, d0: float = D0, step_deg: float = ANGLE_ST
     theta, cos_t, sin_t = heading_grid(step_deg)
     return _fit_boxes_numba(pts, order, offsets, theta, cos_t, sin_t, float(d0), plane,
                             edge_choice == "point")
+
+
+# ----------------------------------------------------------------------------- bottoms
+def footprint_bottoms_reference(points, boxes) -> np.ndarray:
+    """Lowest z of the scan points strictly inside each box's BEV footprint (NumPy).
+
+    Parameters
+    ----------
+    points : ndarray of shape (N, 3+), the whole scan (ground included), LiDAR frame
+    boxes : ndarray of shape (K, 7), LiDAR boxes ``x y z l w h yaw``
+
+    Returns
+    -------
+    ndarray of shape (K,), float64: the lowest z, NaN where no point is inside
+    """
+    pts = np.asarray(points, np.float64)[:, :3]
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    out = np.full(len(boxes), np.nan)
+    for k, (x, y, _, l, w, _, yaw) in enumerate(boxes):
+        c, s = np.cos(yaw), np.sin(yaw)
+        dx, dy = pts[:, 0] - x, pts[:, 1] - y
+        u, v = dx * c + dy * s, -dx * s + dy * c
+        inside = (np.abs(u) < l / 2) & (np.abs(v) < w / 2)
+        if inside.any():
+            out[k] = pts[inside, 2].min()
+    return out
+
+
+@njit(cache=True)
+def _footprint_bottoms_numba(pts, boxes, out):
+    for k in range(boxes.shape[0]):
+        x, y, hl, hw = boxes[k, 0], boxes[k, 1], boxes[k, 3] / 2, boxes[k, 4] / 2
+        c, s = np.cos(boxes[k, 6]), np.sin(boxes[k, 6])
+        low = np.inf
+        for i in range(pts.shape[0]):
+            dx = pts[i, 0] - x
+            dy = pts[i, 1] - y
+            if abs(dx * c + dy * s) < hl and abs(-dx * s + dy * c) < hw:
+                low = min(low, pts[i, 2])
+        out[k] = low if low < np.inf else np.nan
+
+
+def footprint_bottoms(points, boxes, fast: bool = True) -> np.ndarray:
+    """Numba twin of :func:`footprint_bottoms_reference` (same decisions, same values)."""
+    if not fast:
+        return footprint_bottoms_reference(points, boxes)
+    pts = np.ascontiguousarray(np.asarray(points)[:, :3], dtype=np.float64)
+    boxes = np.ascontiguousarray(np.asarray(boxes, np.float64).reshape(-1, 7))
+    out = np.full(len(boxes), np.nan)
+    if len(boxes) and len(pts):
+        _footprint_bottoms_numba(pts, boxes, out)
+    return out
+
+
+def with_bottoms(boxes, bottoms) -> np.ndarray:
+    """Boxes moved down (or up) to ``bottoms`` with their tops kept; NaN keeps a box."""
+    boxes = np.array(boxes, np.float64).reshape(-1, 7)
+    bottoms = np.asarray(bottoms, np.float64)
+    ok = np.isfinite(bottoms)
+    top = boxes[ok, 2] + boxes[ok, 5] / 2
+    boxes[ok, 2] = (top + bottoms[ok]) * 0.5
+    boxes[ok, 5] = top - bottoms[ok]
+    return boxes

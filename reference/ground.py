@@ -26,6 +26,10 @@ from modest_bench.errors import DataError, check_param
 Z_MAX_LYFT = -1.5
 Z_MAX_NUSCENES = -1.3
 RADIUS = 30.0  # metres in BEV around the sensor: the road near the car is the flattest part
+#: MODEST's fit region (the authors' ``plane_estimate.range``): |x| < 70 m, |y| < 20 m,
+#: the road ahead and behind, and ground is removed only inside it
+X_MAX = 70.0
+Y_MAX = 20.0
 ITERATIONS = 200
 THRESHOLD = 0.1  # metres: inlier band of a hypothesis (half a kerb)
 GROUND_MARGIN = 0.05  # points lower than this above the plane are ground (PROTOCOL.md)
@@ -42,10 +46,23 @@ def _check_points(points, owner):
     return pts
 
 
-def _candidates(points, z_max, radius):
-    """Indices of the low points near the car that RANSAC may use."""
-    near = points[:, 0] ** 2 + points[:, 1] ** 2 <= radius * radius
-    return np.flatnonzero((points[:, 2] < z_max) & near)
+def in_region(points, x_max=None, y_max=None, radius=None) -> np.ndarray:
+    """(N,) bool: strictly inside ``|x| < x_max``, ``|y| < y_max`` (None: unbounded) and
+    within ``radius`` (BEV, inclusive; None: unbounded) of the sensor."""
+    pts = np.asarray(points)
+    ok = np.ones(len(pts), bool)
+    if x_max is not None:
+        ok &= (pts[:, 0] > -x_max) & (pts[:, 0] < x_max)
+    if y_max is not None:
+        ok &= (pts[:, 1] > -y_max) & (pts[:, 1] < y_max)
+    if radius is not None:
+        ok &= pts[:, 0] ** 2 + pts[:, 1] ** 2 <= radius * radius
+    return ok
+
+
+def _candidates(points, z_max, radius=None, x_max=None, y_max=None):
+    """Indices of the low points in the fit region that RANSAC may use."""
+    return np.flatnonzero((points[:, 2] < z_max) & in_region(points, x_max, y_max, radius))
 
 
 def draw_hypotheses(n_candidates: int, iterations: int, seed: int) -> np.ndarray:
@@ -143,14 +160,16 @@ def _refit(points):
     return np.array([n[0], n[1], n[2], -float(n @ centre)])
 
 
-def fit_ground_plane(points, z_max: float = Z_MAX_LYFT, radius: float = RADIUS,
+def fit_ground_plane(points, z_max: float = Z_MAX_LYFT, radius: float | None = RADIUS,
                      iterations: int = ITERATIONS, threshold: float = THRESHOLD, seed: int = 0,
-                     fast: bool = True) -> np.ndarray:
+                     fast: bool = True, x_max: float | None = None, y_max: float | None = None) -> np.ndarray:
     """Fit the road plane of one scan.
 
-    RANSAC over the points lower than ``z_max`` within ``radius`` (BEV) of the sensor,
-    with hypotheses drawn from ``np.random.default_rng(seed)``; the best hypothesis's
-    inliers are then refitted by least squares.
+    RANSAC over the points lower than ``z_max`` in the fit region (within ``radius``
+    (BEV) of the sensor and inside ``|x| < x_max``, ``|y| < y_max``; the seeds use the
+    authors' rectangle, :data:`X_MAX` x :data:`Y_MAX`, without a radius), with
+    hypotheses drawn from ``np.random.default_rng(seed)``; the best hypothesis's inliers
+    are then refitted by least squares.
 
     Parameters
     ----------
@@ -158,8 +177,8 @@ def fit_ground_plane(points, z_max: float = Z_MAX_LYFT, radius: float = RADIUS,
         Extra columns (intensity) are ignored. Never modified.
     z_max : float
         Only points with LiDAR z below this take part (-1.5 m Lyft, -1.3 m nuScenes).
-    radius : float
-        BEV distance from the sensor, metres.
+    radius : float or None
+        BEV distance from the sensor, metres (None: no disc).
     iterations : int
         Number of RANSAC hypotheses.
     threshold : float
@@ -180,15 +199,20 @@ def fit_ground_plane(points, z_max: float = Z_MAX_LYFT, radius: float = RADIUS,
         Fewer than 3 candidate points, or all hypotheses degenerate.
     """
     owner = "fit_ground_plane"
-    check_param("radius", radius, radius > 0, "a float in (0, inf)", owner)
+    check_param("radius", radius, radius is None or radius > 0, "a float in (0, inf) or None", owner)
+    for name, v in (("x_max", x_max), ("y_max", y_max)):
+        check_param(name, v, v is None or v > 0, "a float in (0, inf) or None", owner)
     check_param("threshold", threshold, threshold > 0, "a float in (0, inf)", owner)
     check_param("iterations", iterations, isinstance(iterations, (int, np.integer)) and iterations >= 1,
                 "an int >= 1", owner)
     pts = _check_points(points, owner)
-    cand = pts[_candidates(pts, z_max, radius)]
+    cand = pts[_candidates(pts, z_max, radius, x_max, y_max)]
     if len(cand) < 3:
-        raise DataError(f"{owner}: only {len(cand)} points below z = {z_max} m within "
-                        f"{radius} m of the sensor; cannot fit a ground plane")
+        region = " and ".join(([f"within {radius} m of the sensor"] if radius is not None else [])
+                              + ([f"inside |x| < {x_max} m, |y| < {y_max} m"]
+                                 if x_max is not None or y_max is not None else [])) or "in the scan"
+        raise DataError(f"{owner}: only {len(cand)} points below z = {z_max} m {region}; "
+                        f"cannot fit a ground plane")
     hyp = draw_hypotheses(len(cand), int(iterations), seed)
     if fast:
         best, _ = _ransac_inliers_numba(cand, hyp, float(threshold))
@@ -225,9 +249,19 @@ def ground_z(plane, x, y):
     return -(a * np.asarray(x, np.float64) + b * np.asarray(y, np.float64) + d) / c
 
 
-def remove_ground(points, plane, margin: float = GROUND_MARGIN) -> np.ndarray:
-    """(N,) bool: points at least ``margin`` metres above the plane (kept for clustering)."""
-    return height_above_plane(points, plane) >= margin
+def remove_ground(points, plane, margin: float = GROUND_MARGIN, x_max: float | None = None,
+                  y_max: float | None = None) -> np.ndarray:
+    """(N,) bool: the points kept for clustering.
+
+    A point is ground (dropped) when it is less than ``margin`` metres above the plane
+    and inside the rectangle ``|x| < x_max``, ``|y| < y_max`` (None: everywhere) --
+    the authors remove ground only where they fitted it, so that a plane is never
+    extrapolated onto hills or ramps far from the car.
+    """
+    ground = height_above_plane(points, plane) < margin
+    if x_max is not None or y_max is not None:
+        ground &= in_region(points, x_max, y_max)
+    return ~ground
 
 
 def plane_to_camera(plane, calib) -> np.ndarray:

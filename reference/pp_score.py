@@ -60,7 +60,8 @@ from modest_bench.errors import ContractError, DataError, check_param
 from modest_bench.executors import default_workers, map_frames
 from modest_bench.io_utils import read_json_if_exists, save_npy, write_json
 
-from .aggregate import RadiusIndex, ScanCache, aggregate_traversal, load_scan, query_order, read_scan
+from .aggregate import (RadiusIndex, ScanCache, aggregate_traversal, load_scan, query_order, read_scan,
+                        without_ego)
 
 __all__ = ["PP_SCORE_VERSION", "radius_counts_reference", "radius_counts", "pp_score_reference",
            "pp_score_from_counts", "compute_pp_scores", "load_pp_score", "read_manifest", "read_last_run"]
@@ -77,6 +78,21 @@ DEFAULT_CHUNK = 8
 
 # per worker process: scans read once serve every chunk that needs them
 _SCAN_CACHE = ScanCache()
+
+#: the ego vehicle's own returns in a nuScenes scan (LiDAR frame, x forward): x in
+#: [-1.15, 1.75), y in [-0.65, 0.65); the authors drop them from every traversal scan
+#: (not from the scored scan itself), ``pre_compute_pp_score.py`` ``remove_center``
+EGO_BOX_NUSCENES = (-1.15, 1.75, -0.65, 0.65)
+
+
+def _is_nuscenes(ds: Dataset) -> bool:
+    # TODO(issue 13): read the dataset identity from meta.json's helper once it exists
+    return "nuscenes" in str(ds.meta.get("source", "")).lower()
+
+
+def default_ego_box(ds: Dataset):
+    """The ego box removed from traversal scans by default: nuScenes' car, else none."""
+    return EGO_BOX_NUSCENES if _is_nuscenes(ds) else None
 
 
 # ----------------------------------------------------------------------------- counts
@@ -170,16 +186,19 @@ def pp_score_from_counts(counts: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- per frame
-def pp_score_frame_reference(data: Dataset, frame_id: str, traversals, radius: float = 0.3) -> np.ndarray:
+def pp_score_frame_reference(data: Dataset, frame_id: str, traversals, radius: float = 0.3,
+                             ego_box=None) -> np.ndarray:
     """The reference PP score of one frame: aggregate each traversal into the origin's
-    LiDAR frame, count with cKDTree, normalised entropy. Returns (N,) float32."""
+    LiDAR frame (without the ``ego_box`` points of each traversal scan), count with
+    cKDTree, normalised entropy. Returns (N,) float32."""
     xyz, pose = load_scan(data, frame_id)
-    clouds = [aggregate_traversal(data, frame_id, t, origin_pose=pose) for t in traversals]
+    clouds = [aggregate_traversal(data, frame_id, t, origin_pose=pose, ego_box=ego_box) for t in traversals]
     counts = radius_counts_reference(np.asarray(xyz, np.float64), clouds, radius)
     return pp_score_reference(counts).astype(np.float32)
 
 
-def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanCache | None = None) -> dict:
+def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanCache | None = None,
+                         ego_box=None) -> dict:
     """Fast PP scores of a run of origin frames that share their radius indexes.
 
     For each traversal sequence, one world-frame :class:`RadiusIndex` holds every scan of
@@ -190,6 +209,8 @@ def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanC
     ----------
     chunk : list of (frame_id, list of Traversal)
     cache : ScanCache, optional
+    ego_box : (x0, x1, y0, y1) or None
+        Points of each traversal scan dropped first (:func:`~.aggregate.ego_mask`).
 
     Returns
     -------
@@ -214,7 +235,8 @@ def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanC
             for s in frames:
                 roles.setdefault(s, f"traversal {seq} of frame {fid}")
         # only the points the chunk's queries can reach
-        index = RadiusIndex.from_scans([cache.scan(data, s, roles[s]) for s in scan_ids], radius,
+        index = RadiusIndex.from_scans([without_ego(cache.scan(data, s, roles[s]), ego_box) for s in scan_ids],
+                                       radius,
                                        near=[queries[fid] for fid, _, _ in jobs])
         for fid, col, frames in jobs:
             mask = np.zeros(len(scan_ids), bool)
@@ -224,15 +246,15 @@ def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanC
     return {fid: pp_score_from_counts(counts[fid]).astype(np.float32) for fid, _ in chunk}
 
 
-def _run_chunk(root: str, radius: float, fast: bool, chunk) -> list:
+def _run_chunk(root: str, radius: float, fast: bool, ego_box, chunk) -> list:
     """Worker: compute and write the scores of one chunk; returns [(frame, points)]."""
     data = Dataset(root)
     out_dir = data.root / PP_DIR
     chunk = [(fid, [Traversal(s, tuple(f)) for s, f in travs]) for fid, travs in chunk]
     if fast:
-        scores = pp_scores_chunk_fast(data, chunk, radius)
+        scores = pp_scores_chunk_fast(data, chunk, radius, ego_box=ego_box)
     else:
-        scores = {fid: pp_score_frame_reference(data, fid, travs, radius) for fid, travs in chunk}
+        scores = {fid: pp_score_frame_reference(data, fid, travs, radius, ego_box) for fid, travs in chunk}
     done = []
     for fid, _ in chunk:
         save_npy(out_dir / f"{fid}.npy", scores[fid])
@@ -279,8 +301,10 @@ def _window(meta: dict):
     return None
 
 
-def _params(data: Dataset, radius: float) -> dict:
+def _params(data: Dataset, radius: float, ego_box=None, max_traversals=None) -> dict:
     return {"radius": float(radius), "window": _window(data.meta),
+            "ego_box": None if ego_box is None else [float(v) for v in ego_box],
+            "max_traversals": None if max_traversals is None else int(max_traversals),
             "traversals_sha256": _sha256_cached(data.root / "traversals.jsonl"),
             "meta_sha256": _sha256_cached(data.root / "meta.json")}
 
@@ -300,7 +324,8 @@ def _wipe(out_dir: Path) -> None:
 # ----------------------------------------------------------------------------- public
 def compute_pp_scores(data, split: str = "train", radius: float = 0.3, workers: int | None = None,
                       executor: str = "local", ray_address: str | None = None, overwrite: bool = False,
-                      fast: bool = True, chunk: int = DEFAULT_CHUNK, progress: bool = True) -> Path:
+                      fast: bool = True, chunk: int = DEFAULT_CHUNK, progress: bool = True,
+                      ego_box="auto", max_traversals: int | None = None) -> Path:
     """PP score of every frame of a split, cached in ``DATA/pp_score/``.
 
     Parameters
@@ -322,6 +347,12 @@ def compute_pp_scores(data, split: str = "train", radius: float = 0.3, workers: 
     chunk : int
         Consecutive origin frames of a sequence that share one index per traversal
         sequence (fast path).
+    ego_box : "auto", (x0, x1, y0, y1) or None
+        LiDAR-frame box whose points are dropped from every traversal scan ("auto":
+        :data:`EGO_BOX_NUSCENES` for nuScenes data, as the authors do, else None).
+    max_traversals : int >= 2 or None
+        Use only the first this many traversals of each frame (the authors'
+        ``limit_traversals``; paper Fig. 6); None: all.
 
     Returns
     -------
@@ -338,12 +369,21 @@ def compute_pp_scores(data, split: str = "train", radius: float = 0.3, workers: 
     check_param("radius", radius, isinstance(radius, (int, float)) and math.isfinite(radius)
                 and radius > 0, "a float in (0, inf)", owner)
     check_param("chunk", chunk, isinstance(chunk, int) and chunk >= 1, "an int >= 1", owner)
+    check_param("max_traversals", max_traversals, max_traversals is None or
+                (isinstance(max_traversals, int) and not isinstance(max_traversals, bool) and max_traversals >= 2),
+                "an int >= 2 or None", owner)
     ds = Dataset(data)
+    if isinstance(ego_box, str) and ego_box == "auto":
+        ego_box = default_ego_box(ds)
+    elif ego_box is not None:
+        ego_box = tuple(float(v) for v in ego_box)
+        check_param("ego_box", ego_box, len(ego_box) == 4 and ego_box[0] < ego_box[1] and ego_box[2] < ego_box[3],
+                    "(x0, x1, y0, y1) with x0 < x1, y0 < y1, or None", owner)
     ids = ds.split(split)
     traversals = ds.traversals
     frames = ds.frames
     out_dir = ds.root / PP_DIR
-    params = _params(ds, radius)
+    params = _params(ds, radius, ego_box, max_traversals)
 
     old = read_manifest(ds.root)
     if overwrite or old is None or old.get("version") != PP_SCORE_VERSION or old.get("params") != params:
@@ -358,6 +398,8 @@ def compute_pp_scores(data, split: str = "train", radius: float = 0.3, workers: 
     todo, skipped, reused = [], {}, 0
     for fid in ids:
         travs = traversals.get(fid)
+        if travs and max_traversals is not None:
+            travs = travs[:max_traversals]
         if not travs:
             skipped[fid] = "no traversals in traversals.jsonl"
         elif len(travs) < 2:
@@ -394,7 +436,7 @@ def compute_pp_scores(data, split: str = "train", radius: float = 0.3, workers: 
     if current:
         chunks.append(current)
 
-    fn = partial(_run_chunk, str(ds.root), float(radius), bool(fast))
+    fn = partial(_run_chunk, str(ds.root), float(radius), bool(fast), ego_box)
     results = map_frames(fn, chunks, workers=workers, executor=executor, ray_address=ray_address,
                          desc=f"pp-score ({len(todo)} frames, in runs of <= {size})", progress=progress)
     n_trav = {fid: len(t) for fid, t in todo}

@@ -7,7 +7,11 @@ after three filters, per frame:
 2. with the PP filter (MODEST), a box is dropped when the ``percentile``-th percentile
    (alpha = 20) of the PP scores of its points exceeds ``gamma`` (0.7): most of it is
    persistent background, not a mobile object;
-3. greedy BEV NMS at IoU ``nms_iou`` (0.1), highest score first.
+3. greedy BEV NMS at IoU ``nms_iou`` (0.1), highest score first;
+4. (``fov``, default) a box whose centre does not project into the frame's camera
+   image, in front of the camera, is dropped -- after NMS, as the authors'
+   ``combine_labels.py`` does with ``fov_only=True``, so that a detector trained on the
+   whole scan hands on the same camera-view labels the seeds are.
 
 The per-box decision of 1 and 2 is a pure function with a NumPy reference
 (:func:`pseudo_label_keep_reference`: :func:`~modest_bench.geometry.points_in_boxes`
@@ -35,7 +39,7 @@ from numba import njit
 from modest_bench.dataset import Dataset
 from modest_bench.errors import ConfigError, ContractError, DataError, check_param
 from modest_bench.executors import map_frames
-from modest_bench.geometry import labels_to_lidar, points_in_boxes
+from modest_bench.geometry import in_camera_fov, labels_to_lidar, points_in_boxes
 from modest_bench.io_utils import atomic_dir
 from modest_bench.iou import nms_bev
 from modest_bench.kitti import DYNAMIC, Labels, read_labels
@@ -152,7 +156,7 @@ def pseudo_label_keep(points, boxes, pp=None, percentile: float = 20.0, gamma: f
 
 # ----------------------------------------------------------------------------- per frame
 def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.0, gamma: float = 0.7,
-                 nms_iou: float = 0.1, min_score: float = 0.0, fast: bool = True):
+                 nms_iou: float = 0.1, min_score: float = 0.0, fast: bool = True, image_size=None):
     """Filter one frame's predictions.
 
     Parameters
@@ -162,16 +166,19 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
     points : ndarray of shape (M, 3+), the frame's scan, LiDAR frame
     calib : Calib
     pp : ndarray of shape (M,) or None (no PP filter)
+    image_size : (width, height) or None
+        The frame's image: boxes whose centre projects outside it are dropped after NMS
+        (None: no FOV filter).
 
     Returns
     -------
     kept : Labels
         Type ``Dynamic``, no score, input order.
     stats : dict
-        ``boxes``, ``low_score``, ``empty_or_pp`` (dropped by 1-2), ``nms``, ``kept``.
+        ``boxes``, ``low_score``, ``empty_or_pp`` (dropped by 1-2), ``nms``, ``fov``, ``kept``.
     """
     n = len(labels)
-    stats = {"boxes": n, "low_score": 0, "empty_or_pp": 0, "nms": 0, "kept": 0}
+    stats = {"boxes": n, "low_score": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
     if n == 0:
         return Labels.empty(), stats
     if labels.score is None:  # unscored boxes: no score cut, NMS keeps file order
@@ -188,13 +195,17 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
     kept = nms_bev(boxes[idx][:, [0, 1, 3, 4, 6]], scores[idx], nms_iou)
     stats["nms"] = len(idx) - len(kept)
     idx = np.sort(idx[kept])
+    if image_size is not None and len(idx):
+        inside = in_camera_fov(boxes[idx], calib, image_size)
+        stats["fov"] = int((~inside).sum())
+        idx = idx[inside]
     stats["kept"] = len(idx)
     out = dataclasses.replace(labels.subset(idx), score=None).with_type(DYNAMIC)
     return out, stats
 
 
 def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percentile: float,
-                gamma: float, nms_iou: float, min_score: float, fast: bool, fid: str):
+                gamma: float, nms_iou: float, min_score: float, fast: bool, fov: bool, fid: str):
     """Worker: (frame, label text, stats) of one frame."""
     data = Dataset(root)
     labels = read_labels(Path(pred_dir) / f"{fid}.txt")
@@ -205,7 +216,9 @@ def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percen
     pp = None
     if use_pp and fid not in no_pp and len(labels):
         pp = load_pp_score(root, fid)
-    kept, stats = filter_frame(labels, pts, data.calib(fid), pp, percentile, gamma, nms_iou, min_score, fast)
+    image_size = data.image_size(fid) if fov else None
+    kept, stats = filter_frame(labels, pts, data.calib(fid), pp, percentile, gamma, nms_iou, min_score, fast,
+                               image_size)
     stats["pp_filtered"] = pp is not None
     return fid, "".join(line + "\n" for line in kept.to_lines()), stats
 
@@ -214,7 +227,7 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                             percentile: float = 20.0, gamma: float = 0.7, nms_iou: float = 0.1,
                             min_score: float = 0.0, workers: int | None = None, executor: str = "local",
                             ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
-                            progress: bool = True) -> dict:
+                            progress: bool = True, fov: bool = True) -> dict:
     """:func:`filter_pseudo_labels`, returning ``{"out": Path, "frames": n, "totals": {...},
     "without_pp": [frames that had no PP score]}`` for reports."""
     owner = "filter_pseudo_labels"
@@ -249,10 +262,10 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                             f"--data {ds.root}, or disable the PP filter)")
         no_pp = frozenset(manifest.get("skipped", {}))
     fn = partial(_filter_one, str(ds.root), str(pred_dir), bool(use_pp), no_pp, float(percentile),
-                 float(gamma), float(nms_iou), float(min_score), bool(fast))
+                 float(gamma), float(nms_iou), float(min_score), bool(fast), bool(fov))
     results = map_frames(fn, ids, workers=workers, executor=executor, ray_address=ray_address,
                          desc="pseudo-labels", progress=progress)
-    totals = {"boxes": 0, "low_score": 0, "empty_or_pp": 0, "nms": 0, "kept": 0}
+    totals = {"boxes": 0, "low_score": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
     without = []
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         for fid, text, stats in results:
@@ -268,7 +281,7 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
                          percentile: float = 20.0, gamma: float = 0.7, nms_iou: float = 0.1,
                          min_score: float = 0.0, workers: int | None = None, executor: str = "local",
                          ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
-                         progress: bool = True) -> Path:
+                         progress: bool = True, fov: bool = True) -> Path:
     """Turn a prediction folder into the next round's pseudo-labels.
 
     Parameters
@@ -288,6 +301,9 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
     min_score : float
         Drop predictions scoring below this first (0 keeps all; not applied to
         prediction files without scores).
+    fov : bool
+        Keep only boxes whose centre projects into the frame's own camera image (the
+        authors' ``fov_only=True``; they used one fixed image size per dataset).
 
     Returns
     -------
@@ -304,4 +320,4 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
     """
     return run_pseudo_label_filter(data, pred_dir, out_dir, split, use_pp, percentile, gamma, nms_iou,
                                    min_score, workers, executor, ray_address, overwrite, fast,
-                                   progress)["out"]
+                                   progress, fov)["out"]

@@ -3,16 +3,18 @@
 Per frame (:func:`seeds_for_frame`), in the paper's order, with one ground plane
 shared by every step:
 
-1. ground plane: seeded RANSAC on the low points near the car
-   (:func:`~modest_bench.reference.ground.fit_ground_plane`); points less than 0.05 m
-   above it are removed;
+1. ground plane: seeded RANSAC on the low points of the authors' fit rectangle
+   (|x| < 70 m, |y| < 20 m; :func:`~modest_bench.reference.ground.fit_ground_plane`);
+   points inside that rectangle less than 0.05 m above it are removed; only points
+   with x in (-70, 70], y in (-40, 40] are clustered (the authors' ``limit_range``);
 2. graph: mutual K-NN (K = 70) within r' = 2 m, edge weight ``|tau_p - tau_q|``
    (MODEST) or the Euclidean distance (MODEST-PP);
 3. DBSCAN on the graph (eps 0.1 MODEST, 1.0 MODEST-PP; min_samples 10);
 4. MODEST only: drop clusters whose 20th percentile of tau exceeds 0.7;
 5. common sense: >= 10 points, highest point > 0.5 m and lowest < 1.0 m above the
    ground, and (after fitting) box volume in [0.5, 120] m^3;
-6. L-shape box per cluster (closeness criterion), bottom extended to the ground;
+6. L-shape box per cluster (closeness criterion), bottom at the lowest scan point
+   (ground included) inside its footprint;
 7. BEV NMS at IoU 0.1, more points first (:func:`~modest_bench.reference.filters.seed_nms`);
 8. keep boxes whose centre projects into the front camera.
 
@@ -59,6 +61,12 @@ from . import box_fit, cluster, filters, ground, graph
 SEEDS_VERSION = 1
 MANIFEST = "manifest.json"
 VARIANTS = ("modest", "modest-pp")
+BOX_BOTTOMS = ("scan", "plane")
+#: SeedParams overrides that restore modest-bench's choices before the authors' code
+#: was the reference (issue 13): 30 m fit disc, ground removed everywhere, every point
+#: clustered, bottoms at min(plane, lowest cluster point)
+LEGACY = {"ground_radius": 30.0, "ground_x_max": None, "ground_y_max": None, "ground_in_region_only": False,
+          "cluster_x_max": None, "cluster_y_max": None, "box_bottom": "plane"}
 
 
 @dataclass(frozen=True)
@@ -70,10 +78,16 @@ class SeedParams:
 
     # ground plane
     ground_z_max: float = ground.Z_MAX_LYFT
-    ground_radius: float = ground.RADIUS
+    ground_radius: float | None = None  # None: the rectangle only (ours before: a 30 m disc)
+    ground_x_max: float | None = ground.X_MAX
+    ground_y_max: float | None = ground.Y_MAX
+    ground_in_region_only: bool = True  # remove ground only inside the fit rectangle (authors)
     ground_iterations: int = ground.ITERATIONS
     ground_threshold: float = ground.THRESHOLD
     ground_margin: float = ground.GROUND_MARGIN
+    # points clustered: x in (-x_max, x_max], y in (-y_max, y_max] (None: all)
+    cluster_x_max: float | None = 70.0
+    cluster_y_max: float | None = 40.0
     # graph and DBSCAN
     knn: int = graph.K
     graph_radius: float = graph.RADIUS
@@ -94,6 +108,7 @@ class SeedParams:
     d0: float = box_fit.D0
     angle_step_deg: float = box_fit.ANGLE_STEP_DEG
     edge_choice: str = "point"
+    box_bottom: str = "scan"  # "scan": lowest scan point in the footprint (authors); "plane"
     nms_iou: float = filters.NMS_IOU
     fov: bool = True
     # randomness (RANSAC)
@@ -104,9 +119,14 @@ class SeedParams:
         check_param("weight", self.weight, self.weight in graph.WEIGHTS, f"one of {graph.WEIGHTS}", owner)
         check_param("edge_choice", self.edge_choice, self.edge_choice in box_fit.EDGE_CHOICES,
                     f"one of {box_fit.EDGE_CHOICES}", owner)
-        for name in ("ground_radius", "ground_threshold", "graph_radius", "eps", "d0", "angle_step_deg"):
+        check_param("box_bottom", self.box_bottom, self.box_bottom in BOX_BOTTOMS, f"one of {BOX_BOTTOMS}", owner)
+        for name in ("ground_threshold", "graph_radius", "eps", "d0", "angle_step_deg"):
             v = getattr(self, name)
             check_param(name, v, isinstance(v, (int, float)) and v > 0, "a float in (0, inf)", owner)
+        for name in ("ground_radius", "ground_x_max", "ground_y_max", "cluster_x_max", "cluster_y_max"):
+            v = getattr(self, name)
+            check_param(name, v, v is None or (isinstance(v, (int, float)) and v > 0),
+                        "a float in (0, inf) or None", owner)
         for name in ("ground_iterations", "knn", "min_samples", "min_points"):
             v = getattr(self, name)
             check_param(name, v, isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1,
@@ -147,10 +167,34 @@ def _checked(d: dict) -> dict:
     return dict(d)
 
 
+def cluster_range_mask(points, p: SeedParams) -> np.ndarray:
+    """(N,) bool: x in (-cluster_x_max, cluster_x_max], y in (-cluster_y_max, cluster_y_max]
+    (the authors' half-open ``limit_range``; None: unbounded)."""
+    pts = np.asarray(points)
+    ok = np.ones(len(pts), bool)
+    for axis, lim in ((0, p.cluster_x_max), (1, p.cluster_y_max)):
+        if lim is not None:
+            ok &= (pts[:, axis] > -lim) & (pts[:, axis] <= lim)
+    return ok
+
+
+def ground_and_clustered(pts, p: SeedParams, fast: bool = True):
+    """Step 1: the frame's plane, every point's height above it, and the indices of the
+    points that are clustered (not ground, inside the cluster range)."""
+    plane = ground.fit_ground_plane(pts, z_max=p.ground_z_max, radius=p.ground_radius,
+                                    iterations=p.ground_iterations, threshold=p.ground_threshold,
+                                    seed=p.seed, fast=fast, x_max=p.ground_x_max, y_max=p.ground_y_max)
+    height = ground.height_above_plane(pts, plane)
+    region = (p.ground_x_max, p.ground_y_max) if p.ground_in_region_only else (None, None)
+    keep = ground.remove_ground(pts, plane, p.ground_margin, *region) & cluster_range_mask(pts, p)
+    return plane, height, np.flatnonzero(keep)
+
+
 def boxes_from_clusters(obj, obj_h, obj_tau, labels, plane, p: SeedParams, fast: bool = True,
-                        info: dict | None = None):
+                        info: dict | None = None, scan=None):
     """From DBSCAN labels of the above-ground points to ranked seed boxes: PP cluster
     filter, common-sense rules, L-shape fitting, NMS by cluster size (no FOV filter).
+    ``scan`` is the whole scan (ground included), needed for ``box_bottom="scan"``.
 
     Returns (boxes (K, 7), points per box (K,)); ``info`` gets the counts after each step.
     """
@@ -170,6 +214,10 @@ def boxes_from_clusters(obj, obj_h, obj_tau, labels, plane, p: SeedParams, fast:
     n_pts, low, high = n_pts[pre], low[pre], high[pre]
     boxes = box_fit.fit_boxes(obj, members, plane, d0=p.d0, step_deg=p.angle_step_deg,
                               edge_choice=p.edge_choice, fast=fast)
+    if p.box_bottom == "scan" and len(boxes):
+        if scan is None:
+            raise ValueError("boxes_from_clusters: box_bottom='scan' needs the whole scan")
+        boxes = box_fit.with_bottoms(boxes, box_fit.footprint_bottoms(scan, boxes, fast=fast))
     sane = filters.common_sense_mask(n_pts, boxes, low, high, p.min_points, (p.min_volume, p.max_volume),
                                      p.min_max_height, p.max_min_height)
     boxes, n_pts = boxes[sane], n_pts[sane]
@@ -232,18 +280,14 @@ def seeds_for_frame(points, tau, calib, image_size, params: SeedParams | dict | 
     else:
         tau = None
 
-    plane = ground.fit_ground_plane(pts, z_max=p.ground_z_max, radius=p.ground_radius,
-                                    iterations=p.ground_iterations, threshold=p.ground_threshold,
-                                    seed=p.seed, fast=fast)
-    height = ground.height_above_plane(pts, plane)
-    above = np.flatnonzero(height >= p.ground_margin)
+    plane, height, above = ground_and_clustered(pts, p, fast)
     info = {"plane": plane.tolist(), "n_points": len(pts), "n_points_above_ground": len(above)}
     obj, obj_h = pts[above], height[above]
     obj_tau = tau[above] if tau is not None else None
 
     g = graph.mutual_knn_graph(obj, obj_tau, k=p.knn, radius=p.graph_radius, weight=p.weight, fast=fast)
     labels = cluster.dbscan_graph(g, eps=p.eps, min_samples=p.min_samples, fast=fast)
-    boxes, n_pts = boxes_from_clusters(obj, obj_h, obj_tau, labels, plane, p, fast, info)
+    boxes, n_pts = boxes_from_clusters(obj, obj_h, obj_tau, labels, plane, p, fast, info, scan=pts)
     if p.fov and len(boxes):
         inside = filters.fov_mask(boxes, calib, image_size)
         boxes, n_pts = boxes[inside], n_pts[inside]

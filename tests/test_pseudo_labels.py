@@ -16,7 +16,7 @@ from modest_bench.errors import ConfigError, ContractError, DataError
 from modest_bench.geometry import corners_lidar, labels_to_lidar, lidar_to_labels
 from modest_bench.kitti import read_labels, write_labels
 from modest_bench.reference.pp_score import compute_pp_scores
-from modest_bench.reference.pseudo_labels import (filter_pseudo_labels, pseudo_label_keep,
+from modest_bench.reference.pseudo_labels import (filter_frame, filter_pseudo_labels, pseudo_label_keep,
                                                   pseudo_label_keep_reference)
 from test_pp_score import build_world
 
@@ -130,8 +130,9 @@ def test_filter_keeps_movers_drops_persistent_empty_and_duplicates(world_pp, tmp
     pred = tmp_path / "pred"
     write_predictions(world_pp, pred)
     before = {p.name: p.read_bytes() for p in pred.iterdir()}
+    # this world's cars are closer than its camera sees: the FOV rule is tested below
     ids = Dataset(world_pp).split("train")
-    out = filter_pseudo_labels(world_pp, pred, tmp_path / "pl", workers=1, progress=False)
+    out = filter_pseudo_labels(world_pp, pred, tmp_path / "pl", workers=1, progress=False, fov=False)
     assert sorted(p.stem for p in out.iterdir()) == sorted(ids)
     last = ids[-1]  # no traversals: PP filter cannot apply there
     for fid in ids:
@@ -143,15 +144,15 @@ def test_filter_keeps_movers_drops_persistent_empty_and_duplicates(world_pp, tmp
         np.testing.assert_array_equal(got.loc, src.loc[want])  # numbers untouched
         np.testing.assert_array_equal(got.dims, src.dims[want])
         assert got.score is None
-    nopp = filter_pseudo_labels(world_pp, pred, tmp_path / "nopp", use_pp=False, workers=1, progress=False)
+    nopp = filter_pseudo_labels(world_pp, pred, tmp_path / "nopp", use_pp=False, workers=1, progress=False, fov=False)
     for fid in ids:
         np.testing.assert_array_equal(read_labels(nopp / f"{fid}.txt").loc, read_labels(pred / f"{fid}.txt").loc[[0, 2]])
     assert {p.name: p.read_bytes() for p in pred.iterdir()} == before
     # the fast and reference decisions give the same folders, and so does a looser NMS
-    ref = filter_pseudo_labels(world_pp, pred, tmp_path / "ref", fast=False, workers=1, progress=False)
+    ref = filter_pseudo_labels(world_pp, pred, tmp_path / "ref", fast=False, workers=1, progress=False, fov=False)
     assert {p.name: p.read_text() for p in ref.iterdir()} == {p.name: p.read_text() for p in out.iterdir()}
     loose = filter_pseudo_labels(world_pp, pred, tmp_path / "loose", use_pp=False, nms_iou=0.9, workers=1,
-                                 progress=False)
+                                 progress=False, fov=False)
     assert len(read_labels(loose / f"{ids[0]}.txt")) == 3
 
 
@@ -218,13 +219,26 @@ def test_cli_pseudo_labels(world_pp, tmp_path, capsys):
     write_predictions(world_pp, pred)
     n = len(Dataset(world_pp).split("train"))
     code, out, err = run_cli(["pseudo-labels", "--data", str(world_pp), "--pred", str(pred), "--out",
-                              str(tmp_path / "pl"), "--workers", "1"], capsys)
+                              str(tmp_path / "pl"), "--workers", "1", "--no-fov-filter"], capsys)
     assert code == 0, err
     assert f"{n} frames, {4 * n} boxes -> {n + 1} kept" in out
+    code, out, _ = run_cli(["pseudo-labels", "--data", str(world_pp), "--pred", str(pred), "--out",
+                            str(tmp_path / "pl_fov"), "--workers", "1"], capsys)
+    # by default the boxes whose centre the camera does not see go (projected by hand here)
+    ds, dropped = Dataset(world_pp), 0
+    for fid in ds.split("train"):
+        every, fov = read_labels(tmp_path / "pl" / f"{fid}.txt"), read_labels(tmp_path / "pl_fov" / f"{fid}.txt")
+        centre = every.loc - np.c_[np.zeros(len(every)), every.dims[:, 0], np.zeros(len(every))] / 2
+        uvw = np.c_[centre, np.ones(len(every))] @ ds.calib(fid).P2.T
+        (w, h), u, v = ds.image_size(fid), uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+        seen = (uvw[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        np.testing.assert_array_equal(fov.loc, every.loc[seen])
+        dropped += int((~seen).sum())
+    assert code == 0 and dropped > 0 and f"{dropped} outside the camera view" in out
     assert "1 frames had no PP score" in err
     code, out, err = run_cli(["pseudo-labels", "--data", str(world_pp), "--pred", str(pred), "--out",
                               str(tmp_path / "pl2"), "--no-pp-filter", "--nms-iou", "0.1",
-                              "--percentile", "20", "--gamma", "0.7", "--workers", "1"], capsys)
+                              "--percentile", "20", "--gamma", "0.7", "--workers", "1", "--no-fov-filter"], capsys)
     assert code == 0 and f"-> {2 * n} kept" in out
     # bad input: one line, exit 2, nothing written
     code, out, err = run_cli(["pseudo-labels", "--data", str(world_pp), "--pred", str(pred), "--out",
@@ -285,7 +299,7 @@ def test_filter_frame_scores_and_order():
     scored = lidar_to_labels(boxes, calib, score=[0.4, 0.9, 0.7])
     kept, stats = filter_frame(scored, pts, calib, None, nms_iou=0.1)
     np.testing.assert_array_equal(kept.loc, scored.loc[[1, 2]])  # NMS keeps the 0.9 one, input order
-    assert stats == {"boxes": 3, "low_score": 0, "empty_or_pp": 0, "nms": 1, "kept": 2}
+    assert stats == {"boxes": 3, "low_score": 0, "empty_or_pp": 0, "nms": 1, "fov": 0, "kept": 2}
     kept, stats = filter_frame(scored, pts, calib, None, nms_iou=0.1, min_score=0.8)
     np.testing.assert_array_equal(kept.loc, scored.loc[[1]])
     assert stats["low_score"] == 2
@@ -293,3 +307,24 @@ def test_filter_frame_scores_and_order():
     kept, stats = filter_frame(unscored, pts, calib, None, nms_iou=0.1, min_score=0.8)
     np.testing.assert_array_equal(kept.loc, unscored.loc[[0, 2]])  # file order decides; no score cut
     assert kept.score is None and list(kept.type) == ["Dynamic", "Dynamic"]
+
+
+def test_fov_filter_runs_after_nms():
+    """As the authors' combine_labels.py: NMS first, then boxes whose centre is outside the
+    image go, so an out-of-view box can still suppress an overlapping in-view one."""
+    from modest_bench.kitti import Calib
+
+    tr = np.array([[0, -1, 0, 0], [0, 0, -1, 0.5], [1, 0, 0, 1.0]], float)
+    k = np.array([[1000, 0, 960, 0], [0, 1000, 540, 0], [0, 0, 1, 0]], float)
+    calib = Calib(P0=k, P1=k, P2=k, P3=k, Tr_velo_to_cam=tr)
+    # centre u = 960 - 1000 y / (x + 1): y = 10.7 -> u = -12.7 (outside), 10.5 -> 5.5 (inside)
+    boxes = np.array([[10, 10.7, 0, 4, 2, 1.5, 0], [10, 10.5, 0, 4, 2, 1.5, 0], [20, 0, 0, 4, 2, 1.5, 0],
+                      [-10, 0, 0, 4, 2, 1.5, 0]])
+    labels = lidar_to_labels(boxes, calib, type="Car", score=[0.9, 0.5, 0.8, 0.7])
+    pts = np.array([[10, 10.6, 0], [20, 0, 0], [-10, 0, 0]], float)
+    kept, stats = filter_frame(labels, pts, calib, image_size=(1920, 1080))
+    np.testing.assert_array_equal(kept.loc, labels.loc[[2]])
+    assert stats == {"boxes": 4, "low_score": 0, "empty_or_pp": 0, "nms": 1, "fov": 2, "kept": 1}
+    everything, stats = filter_frame(labels, pts, calib)
+    np.testing.assert_array_equal(everything.loc, labels.loc[[0, 2, 3]])
+    assert stats["fov"] == 0

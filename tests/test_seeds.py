@@ -17,7 +17,7 @@ from modest_bench.errors import ConfigError, DataError
 from modest_bench.geometry import labels_to_lidar
 from modest_bench.iou import bev_iou
 from modest_bench.kitti import Calib, read_labels, write_calib, write_pose, write_velodyne
-from modest_bench.reference.seeds import SeedParams, generate_seeds, read_seeds_manifest, seeds_for_frame
+from modest_bench.reference.seeds import LEGACY, SeedParams, generate_seeds, read_seeds_manifest, seeds_for_frame
 
 IMAGE = (1920, 1080)
 
@@ -94,8 +94,19 @@ def test_modest_finds_moving_objects_only():
     assert info["after_fov"] == 4 and info["after_nms"] == 5  # the one behind the car
     np.testing.assert_allclose(info["plane"][3], -GROUND_Z, atol=0.02)
     assert np.all(boxes[:, 3] >= boxes[:, 4])
-    # the bottom of every seed is on the ground
-    np.testing.assert_allclose(boxes[:, 2] - boxes[:, 5] / 2, GROUND_Z, atol=0.05)
+    # the bottom of every seed is the lowest scan point (ground included) strictly inside
+    # its footprint (the authors' rule), brute force here; with 2 cm ground noise, the road
+    bottom = boxes[:, 2] - boxes[:, 5] / 2
+    p = pts[:, :3].astype(np.float64)
+    for k, (x, y, _, l, w, _, yaw) in enumerate(boxes):
+        u = (p[:, 0] - x) * np.cos(yaw) + (p[:, 1] - y) * np.sin(yaw)
+        v = -(p[:, 0] - x) * np.sin(yaw) + (p[:, 1] - y) * np.cos(yaw)
+        assert bottom[k] == pytest.approx(p[(np.abs(u) < l / 2) & (np.abs(v) < w / 2), 2].min(), abs=1e-9)
+    np.testing.assert_allclose(bottom, GROUND_Z, atol=0.1)
+    # the legacy rule: min(plane, lowest cluster point), i.e. the road within 5 cm
+    legacy, _ = seeds_for_frame(pts, tau, front_calib(), IMAGE, SeedParams.for_variant("modest", **LEGACY))
+    assert len(legacy) == 4
+    np.testing.assert_allclose(legacy[:, 2] - legacy[:, 5] / 2, GROUND_Z, atol=0.05)
 
 
 def test_modest_pp_keeps_persistent_objects():

@@ -260,4 +260,63 @@ def test_min_score_floor_of_pseudo_labels(plugin, scene, seeds, tmp_path):
                                 "--min-score", floor])
         assert r.exit_code == 0, r.output
         assert (r1_boxes(work) == 0) == want_empty
-        assert json.loads((work / "selftrain.json").read_text())["filter_options"] == {"min_score": float(floor)}
+        assert json.loads((work / "selftrain.json").read_text())["label_source"]["min_score"] == float(floor)
+
+
+def test_self_training_frames_need_not_be_seed_frames(plugin, scene, seeds, tmp_path):
+    """Table 8: R0 trains on the seeded frames only, predicts on every self-training frame,
+    and the later rounds train on all of them."""
+    for f in ("000001", "000003", "000004"):
+        (seeds / f"{f}.txt").unlink()
+    train = (scene / "ImageSets" / "train.txt").read_text().split()
+    seeded = [f for f in train if (seeds / f"{f}.txt").is_file()]
+    work, n = tmp_path / "w", tmp_path / "count"
+    res = _run(scene, work, seeds, n, rounds=1, train_scenes=1.0)
+    assert [r["skipped"] for r in res["rounds"]] == [False, False]
+    assert (work / "data_r0" / "ImageSets" / "train.txt").read_text().split() == seeded
+    assert (work / "data" / "ImageSets" / "train.txt").read_text().split() == train
+    assert sorted(p.stem for p in (work / "round_00" / "labels").glob("*.txt")) == seeded
+    for r in ("round_00", "round_01"):
+        assert sorted(p.stem for p in (work / r / "pred_train").glob("*.txt")) == train
+    assert sorted(p.stem for p in (work / "round_01" / "labels").glob("*.txt")) == train
+    cfg = json.loads((work / "selftrain.json").read_text())
+    assert (cfg["r0_frames"], cfg["train_frames"], cfg["train_scenes"]) == (len(seeded), len(train), 1.0)
+    # the same run again reuses both rounds; the default (seeded frames only) redoes them
+    assert all(r["skipped"] for r in _run(scene, work, seeds, n, rounds=1, train_scenes=1.0)["rounds"])
+    res = _run(scene, work, seeds, n, rounds=1)
+    assert not any(r["skipped"] for r in res["rounds"])
+    assert sorted(p.stem for p in (work / "round_01" / "labels").glob("*.txt")) == seeded
+
+
+def test_label_source_config_feeds_the_hash(plugin, scene, seeds, tmp_path):
+    from modest_bench.rounds import PseudoLabels
+
+    work, n = tmp_path / "w", tmp_path / "count"
+    _run(scene, work, seeds, n, rounds=1)
+    assert _count(n) == 2
+    done1 = json.loads((work / "round_01" / "DONE").read_text())
+    assert done1["inputs"]["source"]["kind"] == "pseudo-labels" and done1["inputs"]["source"]["fov"] is True
+    # a changed label source redoes R1 only
+    selftrain(scene, work, seeds=seeds, detector="tiny", rounds=1, workers=1, progress=False,
+              detector_options={"counter": str(n)}, label_source=PseudoLabels(pp_filter=False, fov=False))
+    assert _count(n) == 3
+    assert json.loads((work / "selftrain.json").read_text())["label_source"]["fov"] is False
+    with pytest.raises(ConfigError, match="unknown pseudo-label option"):
+        _run(scene, work, seeds, n, rounds=1, filter_options={"gama": 0.5})
+    with pytest.raises(ConfigError, match="not both"):
+        _run(scene, work, seeds, n, rounds=1, label_source=PseudoLabels())
+
+
+def test_handed_on_labels_are_the_label_source_applied(plugin, scene, seeds, tmp_path):
+    """What the report reads: R1's own labels after R0, and after the last round the same
+    filter selftrain would apply."""
+    from modest_bench.reference.pseudo_labels import filter_pseudo_labels
+    from modest_bench.selftrain import handed_on_labels
+
+    work, n = tmp_path / "w", tmp_path / "count"
+    _run(scene, work, seeds, n, rounds=1, filter_options={"nms_iou": 0.3})
+    assert handed_on_labels(work, 0, tmp_path / "x") == work / "round_01" / "labels"
+    got = handed_on_labels(work, 1, tmp_path / "after1")
+    want = filter_pseudo_labels(work / "data", work / "round_01" / "pred_train", tmp_path / "want", use_pp=False,
+                                nms_iou=0.3, workers=1, progress=False)
+    assert {p.name: p.read_bytes() for p in got.iterdir()} == {p.name: p.read_bytes() for p in want.iterdir()}

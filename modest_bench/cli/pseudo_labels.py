@@ -24,23 +24,26 @@ from .options import data_option, executor_options, split_option
               help="BEV NMS IoU threshold.")
 @click.option("--min-score", type=float, default=0.0, show_default=True,
               help="Drop predictions scoring below this first.")
+@click.option("--no-fov-filter", "no_fov", is_flag=True,
+              help="Keep boxes outside the camera view too (the authors keep only those whose "
+                   "centre projects into the image).")
 @executor_options
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
-def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_iou, min_score,
+def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_iou, min_score, no_fov,
                   workers, executor, ray_address, overwrite):
     """Drop predicted boxes that hold no point or (MODEST) whose points are mostly
-    persistent (PP percentile > gamma), then BEV NMS; write Dynamic labels, one file a
+    persistent (PP percentile > gamma), then BEV NMS, then boxes outside the camera view; write Dynamic labels, one file a
     frame of SPLIT."""
     from ..reference.pseudo_labels import run_pseudo_label_filter
 
     rep = run_pseudo_label_filter(data, pred_dir, out_dir, split=split, use_pp=not no_pp,
                                   percentile=percentile, gamma=gamma, nms_iou=nms_iou,
                                   min_score=min_score, workers=workers, executor=executor,
-                                  ray_address=ray_address, overwrite=overwrite)
+                                  ray_address=ray_address, overwrite=overwrite, fov=not no_fov)
     t = rep["totals"]
     pp_part = "empty" if no_pp else "empty or persistent"
     click.echo(f"pseudo-labels: {rep['frames']} frames, {t['boxes']} boxes -> {t['kept']} kept "
-               f"({t['low_score']} below min score, {t['empty_or_pp']} {pp_part}, {t['nms']} by NMS) "
+               f"({t['low_score']} below min score, {t['empty_or_pp']} {pp_part}, {t['nms']} by NMS, {t['fov']} outside the camera view) "
                f"-> {rep['out']}")
     if rep["without_pp"]:
         click.echo(f"note: {len(rep['without_pp'])} frames had no PP score (no traversals); "

@@ -20,10 +20,16 @@ from .options import data_option, executor_options, seed_option, split_option
 @click.option("--frames-of", "frames_of", type=click.Path(exists=True, file_okay=False), default=None,
               help="Seed only the frames another seed folder holds (its manifest's frames): e.g. the "
                    "MODEST-PP baseline on exactly the frames MODEST could seed.")
-def seeds(data, out, variant, split, workers, executor, ray_address, seed, overwrite, frames_of):
+@click.option("--scenes", "scenes", type=click.FloatRange(0, 1, min_open=True), default=None,
+              help="Seed only this fraction of the split's scenes (paper Table 8 / Fig. 6; nested: "
+                   "the 5%% scenes are among the 20%% ones). Default: all.")
+@click.option("--legacy", is_flag=True,
+              help="modest-bench's rules before the authors' code became the reference: 30 m ground disc, "
+                   "ground removed everywhere, no cluster range, bottoms at min(plane, lowest point).")
+def seeds(data, out, variant, split, workers, executor, ray_address, seed, overwrite, frames_of, scenes, legacy):
     """Seed boxes for every frame of a split of DATA (resumable: a rerun with the same
     parameters skips finished frames)."""
-    from ..reference.seeds import generate_seeds, read_seeds_manifest
+    from ..reference.seeds import LEGACY, generate_seeds, read_seeds_manifest
 
     frames = None
     if frames_of:
@@ -32,8 +38,15 @@ def seeds(data, out, variant, split, workers, executor, ray_address, seed, overw
             raise click.BadParameter(f"{frames_of} has no manifest.json (not a seeds folder)",
                                      param_hint="--frames-of")
         frames = sorted(other["frames"])
+    if scenes is not None:
+        from ..dataset import Dataset
+        from ..subsets import scene_subset
+
+        ds = Dataset(data)
+        frames = scene_subset(ds, ds.split(split) if frames is None else frames, scenes)
+    params = dict(LEGACY) if legacy else {}
     path = generate_seeds(data, out, variant=variant, split=split, workers=workers, executor=executor,
-                          ray_address=ray_address, overwrite=overwrite, seed=seed, frames=frames)
+                          ray_address=ray_address, overwrite=overwrite, seed=seed, frames=frames, **params)
     manifest = read_seeds_manifest(path)
     n_frames, n_seeds = len(manifest["frames"]), sum(manifest["frames"].values())
     click.echo(f"{n_seeds} {variant} seeds in {n_frames} frames -> {path}")

@@ -26,10 +26,16 @@ from .train import detector_options
 @click.option("--min-score", type=click.FloatRange(0, 1), default=None,
               help="Predictions below this score do not become pseudo-labels (default: the detector's "
                    "choice; bev 0.2).")
+@click.option("--no-fov-filter", "no_fov", is_flag=True,
+              help="Pseudo-labels keep boxes outside the camera view too (the authors keep only those "
+                   "whose centre projects into the image).")
+@click.option("--train-scenes", type=click.FloatRange(0, 1, min_open=True), default=None,
+              help="Self-train over this fraction of DATA's train scenes (every frame of them; 1 = all), "
+                   "whatever frames the seeds cover (paper Table 8). Default: the seeded frames.")
 @seed_option
 @executor_options
 def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, warm_start, protocol, min_score,
-              seed, workers, executor, ray_address):
+              no_fov, train_scenes, seed, workers, executor, ray_address):
     """Self-train a detector; prints the R0..RK table (also in WORK/summary.md)."""
     from ..selftrain import selftrain as run
 
@@ -41,7 +47,9 @@ def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, w
               pp_filter=not no_pp, warm_start=warm_start, seed=seed,
               detector_options=options, workers=workers, executor=executor,
               ray_address=ray_address, protocol=protocol,
-              filter_options=None if min_score is None else {"min_score": min_score})
+              filter_options={**({} if min_score is None else {"min_score": min_score}),
+                              **({"fov": False} if no_fov else {})} or None,
+              train_scenes=train_scenes)
     done = [r["round"] for r in res["rounds"] if r["skipped"]]
     if done:
         click.echo(f"reused finished rounds: {', '.join(f'R{r}' for r in done)}", err=True)

@@ -1,0 +1,136 @@
+"""The self-training workspace layout, ``WORK/round_XX/``, and where a round's labels
+come from (its *label source*).
+
+One owner of the layout: :mod:`modest_bench.selftrain` writes rounds through
+:class:`RoundDir`, and :mod:`modest_bench.report` and the summary read them through it.
+
+A label source is one step with its own configuration (:meth:`config`, which feeds
+the round's resume hash and ``selftrain.json``) that writes a round's training labels:
+
+* :class:`FolderLabels` -- R0's labels, a copy of a folder (the seeds, or the ground
+  truth for the supervised upper bound);
+* :class:`PseudoLabels` -- a later round's labels, the previous round's train
+  predictions filtered (PP filter on: MODEST; off: the ablation).
+
+A new strategy (reward-based, 2D-fused, ...) is a new class with the same three
+members (``kind``, ``config()``, ``make()``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import ConfigError, ContractError
+from .io_utils import atomic_dir
+
+
+class RoundDir:
+    """``WORK/round_XX/``: labels/, model/, pred_train/, pred_test/, eval.json, DONE."""
+
+    PARTS = ("labels", "pred_train", "pred_test", "eval.json")
+
+    def __init__(self, work, r: int):
+        self.work = Path(work)
+        self.round = int(r)
+        self.path = self.work / f"round_{self.round:02d}"
+
+    labels = property(lambda self: self.path / "labels")
+    model = property(lambda self: self.path / "model")
+    pred_train = property(lambda self: self.path / "pred_train")
+    pred_test = property(lambda self: self.path / "pred_test")
+    eval_json = property(lambda self: self.path / "eval.json")
+    done = property(lambda self: self.path / "DONE")
+
+    def pred(self, split: str) -> Path:
+        return self.path / f"pred_{split}"
+
+    @classmethod
+    def all(cls, work) -> list["RoundDir"]:
+        """The rounds present in ``work``, in order."""
+        out = []
+        for d in sorted(Path(work).glob("round_*")):
+            tail = d.name.split("_", 1)[1]
+            if d.is_dir() and tail.isdigit():
+                out.append(cls(work, int(tail)))
+        return out
+
+    def __repr__(self) -> str:
+        return f"RoundDir({str(self.path)!r})"
+
+
+# ----------------------------------------------------------------------------- label sources
+def copy_labels(src: Path, dst: Path, frames) -> None:
+    """``dst`` (atomically) = the label files of ``frames`` in ``src``."""
+    if not src.is_dir():
+        raise ContractError("label folder is missing", src)
+    with atomic_dir(dst, overwrite=True) as tmp:
+        for f in frames:
+            p = src / f"{f}.txt"
+            if not p.is_file():
+                raise ContractError(f"frame {f}: label file is missing", p)
+            shutil.copyfile(p, tmp / f"{f}.txt")
+
+
+@dataclass(frozen=True)
+class FolderLabels:
+    """R0's labels: the files of a folder (``kind`` ``seeds`` or ``supervised``)."""
+
+    path: Path
+    kind: str = "seeds"
+    needs_pp = False
+
+    def config(self, frames) -> dict:
+        from .selftrain import hash_label_dir
+
+        return {"kind": self.kind, "labels": hash_label_dir(self.path, frames)}
+
+    def make(self, ctx, r: int, out: Path) -> None:
+        copy_labels(Path(self.path), out, ctx.r0_frames)
+
+
+@dataclass(frozen=True)
+class PseudoLabels:
+    """A later round's labels: round r-1's train predictions, filtered
+    (:func:`~modest_bench.reference.pseudo_labels.filter_pseudo_labels`)."""
+
+    pp_filter: bool = True
+    percentile: float = 20.0
+    gamma: float = 0.7
+    nms_iou: float = 0.1
+    min_score: float = 0.0
+    fov: bool = True
+    kind = "pseudo-labels"
+
+    @property
+    def needs_pp(self) -> bool:
+        return self.pp_filter
+
+    @classmethod
+    def from_options(cls, pp_filter: bool = True, **options) -> "PseudoLabels":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(options) - names)
+        if unknown:
+            raise ConfigError(f"unknown pseudo-label option(s) {', '.join(map(repr, unknown))}; "
+                              f"known: {', '.join(sorted(names - {'pp_filter'}))}")
+        return cls(pp_filter=bool(pp_filter), **options)
+
+    def config(self, prev_pred_train_hash: str | None = None) -> dict:
+        return {"kind": self.kind, **dataclasses.asdict(self), "pred_train": prev_pred_train_hash}
+
+    def make(self, ctx, r: int, out: Path, pred_dir: Path | None = None) -> None:
+        from .reference.pseudo_labels import filter_pseudo_labels
+
+        pred = pred_dir if pred_dir is not None else RoundDir(ctx.work, r - 1).pred_train
+        filter_pseudo_labels(ctx.data, pred, out, split="train", use_pp=self.pp_filter,
+                             percentile=self.percentile, gamma=self.gamma, nms_iou=self.nms_iou,
+                             min_score=self.min_score, fov=self.fov, workers=ctx.workers, executor=ctx.executor,
+                             ray_address=ctx.ray_address, overwrite=True, progress=ctx.progress)
+
+
+def label_source_from_config(cfg: dict):
+    """The later-round source recorded in ``selftrain.json`` (``label_source``)."""
+    cfg = {k: v for k, v in dict(cfg).items() if k not in ("kind", "pred_train")}
+    return PseudoLabels.from_options(**cfg)
