@@ -12,6 +12,7 @@ from helpers import run_cli
 from modest_bench.dataset import Dataset
 from modest_bench.errors import ConfigError
 from modest_bench.reference.pp_score import load_pp_score, pp_score_frame_reference
+from modest_bench.reference.seeds import LEGACY
 from modest_bench.subsets import scene_order, scene_subset
 
 
@@ -51,6 +52,12 @@ def test_cli_seeds_from_a_fraction_of_the_scenes(tiny_lyft_pp, tmp_path, capsys)
     assert sorted(p.stem for p in out.glob("*.txt")) == sorted(manifest["frames"])
     code, _, err = run_cli(["seeds", "--data", tiny_lyft_pp, "--out", tmp_path / "bad", "--scenes", "0"], capsys)
     assert code == 2 and "--scenes" in err
+    # --legacy records modest-bench's earlier rules in the manifest
+    code, _, err = run_cli(["seeds", "--data", tiny_lyft_pp, "--out", tmp_path / "legacy", "--scenes", "0.5",
+                            "--legacy", "--workers", "1"], capsys)
+    assert code == 0, err
+    params = json.loads((tmp_path / "legacy" / "manifest.json").read_text())["params"]
+    assert all(params[k] == v for k, v in LEGACY.items()) and manifest["params"]["box_bottom"] == "scan"
 
 
 def test_cli_pp_score_from_the_first_traversals(tmp_path, capsys):

@@ -286,6 +286,13 @@ def test_self_training_frames_need_not_be_seed_frames(plugin, scene, seeds, tmp_
     res = _run(scene, work, seeds, n, rounds=1)
     assert not any(r["skipped"] for r in res["rounds"])
     assert sorted(p.stem for p in (work / "round_01" / "labels").glob("*.txt")) == seeded
+    # from the CLI as a user runs it
+    r = CliRunner().invoke(cli, ["selftrain", "--data", str(scene), "--seeds", str(seeds), "--detector", "tiny",
+                                 "--rounds", "1", "--work", str(tmp_path / "cli"), "--no-pp-filter",
+                                 "--no-fov-filter", "--train-scenes", "1", "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.stem for p in (tmp_path / "cli" / "round_01" / "labels").glob("*.txt")) == train
+    assert json.loads((tmp_path / "cli" / "selftrain.json").read_text())["label_source"]["fov"] is False
 
 
 def test_label_source_config_feeds_the_hash(plugin, scene, seeds, tmp_path):
