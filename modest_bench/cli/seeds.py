@@ -22,7 +22,7 @@ from .options import data_option, executor_options, seed_option, split_option
                    "MODEST-PP baseline on exactly the frames MODEST could seed.")
 @click.option("--scenes", "scenes", type=click.FloatRange(0, 1, min_open=True), default=None,
               help="Seed only this fraction of the split's scenes (paper Table 8 / Fig. 6; nested: "
-                   "the 5%% scenes are among the 20%% ones). Default: all.")
+                   "the 5% scenes are among the 20% ones). Default: all.")
 @click.option("--legacy", is_flag=True,
               help="modest-bench's rules before the authors' code became the reference: 30 m ground disc, "
                    "ground removed everywhere, no cluster range, bottoms at min(plane, lowest point).")
