@@ -40,7 +40,10 @@ def authors(tmp_path_factory) -> Path:
     with tarfile.open(TARBALL) as tf:
         members = [m for m in tf.getmembers() if m.isfile()
                    and m.name.lstrip("./").startswith("generate_cluster_mask/")]
-        tf.extractall(dest, members=members, filter="data")
+        try:
+            tf.extractall(dest, members=members, filter="data")
+        except TypeError:  # Python < 3.10.12 has no extraction filters
+            tf.extractall(dest, members=members)
     return dest / "generate_cluster_mask"
 
 
