@@ -37,7 +37,7 @@ from .split import split_sequences
 from .traversals import TraversalParams, build_traversal_index
 
 #: bumped whenever the output of the same input changes
-CONVERTER_VERSION = "1"
+CONVERTER_VERSION = "2"  # 2: the authors' traversal, label_2 and nuScenes class rules
 PLAN_FILE = ".convert_plan.json"
 
 #: camera x = -LiDAR y, camera y = -LiDAR z, camera z = LiDAR x (ARCHITECTURE.md)
@@ -52,13 +52,14 @@ LYFT_CLASSES = {
     "bicycle": "Cyclist", "motorcycle": "Cyclist",
 }
 
-#: nuScenes category (a trailing ".*" matches every sub-category) -> grouped GT class
+#: nuScenes detection name (the devkit's ``category_to_detection_name``, as the authors)
+#: -> grouped GT class; stroller, wheelchair, personal_mobility and the emergency
+#: vehicles have no detection name and stay out
 NUSCENES_CLASSES = {
-    "vehicle.car": "Car",
-    "vehicle.truck": "Truck", "vehicle.bus.*": "Truck", "vehicle.emergency.*": "Truck",
-    "vehicle.construction": "Truck", "vehicle.trailer": "Truck",
-    "human.pedestrian.*": "Pedestrian",
-    "vehicle.bicycle": "Cyclist", "vehicle.motorcycle": "Cyclist",
+    "car": "Car",
+    "truck": "Truck", "bus": "Truck", "construction_vehicle": "Truck", "trailer": "Truck",
+    "pedestrian": "Pedestrian",
+    "bicycle": "Cyclist", "motorcycle": "Cyclist",
 }
 
 
@@ -72,13 +73,22 @@ def map_category(name: str, class_map: dict):
     return None
 
 
-def collect_annotations(get, tokens, class_map: dict):
+def nuscenes_class(category: str):
+    """Grouped class of a nuScenes category through the devkit's detection names."""
+    from nuscenes.eval.detection.utils import category_to_detection_name
+
+    return NUSCENES_CLASSES.get(category_to_detection_name(category))
+
+
+def collect_annotations(get, tokens, class_map):
     """World-frame boxes of the mobile classes among a sample's annotation tokens, read
-    through an SDK's ``get``. Returns (centres, sizes wlh, quaternions wxyz, classes, tokens)."""
+    through an SDK's ``get``; ``class_map`` a dict (:func:`map_category`) or a function of
+    the category name. Returns (centres, sizes wlh, quaternions wxyz, classes, tokens)."""
     centre, wlh, quat, types, kept = [], [], [], [], []
+    classify = class_map if callable(class_map) else (lambda name: map_category(name, class_map))
     for token in tokens:
         ann = get("sample_annotation", token)
-        cls = map_category(ann["category_name"], class_map)
+        cls = classify(ann["category_name"])
         if cls is None:
             continue
         centre.append(ann["translation"])
@@ -144,6 +154,8 @@ def heading(pose: np.ndarray) -> float:
 # ----------------------------------------------------------------------------- conversion
 def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dict, axis: str,
                    cutoff, test_share, traversal: TraversalParams, extra_meta: dict | None = None,
+                   dataset: str | None = None, protocol: str | None = None,
+                   label_2_rule: str = "corners-all", test_frames: str = "all",
                    workers=None, executor="local", ray_address=None, overwrite=False,
                    progress=True) -> Path:
     """Split, number, write and index the frames an adapter collected.
@@ -157,6 +169,16 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     axis, cutoff, test_share
         Geographic split (see :func:`~modest_bench.converters.split.split_sequences`).
     traversal : TraversalParams
+    dataset, protocol : str
+        The dataset's identity (``lyft``, ``nuscenes``) and its evaluation protocol
+        preset, recorded in meta.json for every later stage (default: ``source`` and
+        ``modest-<source>``).
+    label_2_rule : str
+        Which boxes ``label_2`` keeps (``converters/fov.py``).
+    test_frames : {"all", "traversals"}
+        ``traversals``: ImageSets/test.txt lists only the test keyframes with at least
+        ``traversal.min_traversals`` traversals among the test sequences (the authors'
+        nuScenes test set).
 
     Returns
     -------
@@ -164,6 +186,9 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     """
     out = Path(out)
     traversal.check("convert")
+    if test_frames not in ("all", "traversals"):
+        raise ConfigError(f"The 'test_frames' parameter of convert must be one of ('all', 'traversals'). "
+                          f"Got {test_frames!r} instead.")
     if axis not in ("x", "y"):
         raise ConfigError(f"The 'axis' parameter of convert must be one of ('x', 'y'). Got {axis!r} instead.")
     if not jobs:
@@ -184,6 +209,7 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     for i, j in enumerate(kept):
         j.id = f"{i:0{width}d}"
         j.split = split.assignment[j.sequence]
+        j.fov_rule = label_2_rule
         try:
             n, extra = source_points(j.lidar_path)
         except FileNotFoundError:
@@ -202,6 +228,7 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
 
     plan = {"converter_version": CONVERTER_VERSION, "source": source, "version": version,
             "split": {"axis": axis, "cutoff": split.cutoff}, "traversal": traversal.to_dict(),
+            "label_2_rule": label_2_rule, "test_frames": test_frames,
             "frames": hashlib.sha256(json.dumps(
                 [[j.id, j.tokens.get("lidar"), j.lidar_path, j.plane_z_max] for j in kept]).encode()
             ).hexdigest()}
@@ -212,16 +239,25 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
                            progress=progress)
 
     rows = [{"id": j.id, "sequence": j.sequence, "timestamp": j.timestamp, "tokens": j.tokens,
-             "xy": [float(j.pose[0, 3]), float(j.pose[1, 3])], "yaw": heading(j.pose),
+             "xy": [float(j.pose[0, 3]), float(j.pose[1, 3])], "ego_xy": [float(v) for v in ego_xy(j)],
+             "yaw": heading(j.pose),
              "split": j.split, "image_size": [int(j.image_size[0]), int(j.image_size[1])],
              "keyframe": bool(j.keyframe)} for j in kept]
     write_jsonl(out / "frames.jsonl", rows)
     ids = {s: [j.id for j in kept if j.split == s and j.keyframe] for s in ("train", "test")}
+    test_all = len(ids["test"])
+    if test_frames == "traversals":
+        indexed = {r["frame"] for r in traversal_rows(kept, traversal, "test")}
+        ids["test"] = [i for i in ids["test"] if i in indexed]
     for name, key in (("train", "train"), ("test", "test"), ("val", "test")):
         write_text(out / "ImageSets" / f"{name}.txt", "".join(i + "\n" for i in ids[key]))
     index_rows = traversal_rows(kept, traversal)
     write_jsonl(out / "traversals.jsonl", index_rows)
     meta = _meta(kept, summaries, split, plan, class_map, traversal, index_rows, truncated)
+    meta["counts"]["frames"]["test"] = len(ids["test"])
+    meta["counts"]["frames"]["test_without_traversals"] = test_all - len(ids["test"])
+    meta.update({"dataset": dataset or source, "protocol": protocol or f"modest-{source}",
+                 "label_2_rule": label_2_rule, "test_frames": test_frames})
     meta.update(extra_meta or {})
     # Run bookkeeping stays out of meta.json: everything downstream (PP manifest, seeds,
     # selftrain's DONE) hashes meta.json, so a no-op rerun must leave it byte-identical.
@@ -230,17 +266,24 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     return out
 
 
-def traversal_rows(kept: list, traversal: TraversalParams) -> list:
-    """traversals.jsonl rows: train keyframes as origins, every train frame as candidate."""
-    train = [j for j in kept if j.split == "train"]
+def ego_xy(job) -> tuple:
+    """World BEV position of the ego vehicle (the LiDAR's when the adapter gave none)."""
+    return tuple(job.ego_xy) if job.ego_xy is not None else (job.pose[0, 3], job.pose[1, 3])
+
+
+def traversal_rows(kept: list, traversal: TraversalParams, split: str = "train") -> list:
+    """traversals.jsonl rows: the split's keyframes as origins, every frame of the split
+    (sweeps included) as candidate. Positions are the ego's and the forward vector the
+    first row of the ego rotation, as the authors' ``oxts`` files give them."""
+    train = [j for j in kept if j.split == split]
     if not train:
         return []
-    xy = np.array([[j.pose[0, 3], j.pose[1, 3]] for j in train])
-    yaw = np.array([heading(j.pose) for j in train])
+    xy = np.array([ego_xy(j) for j in train], np.float64)
+    forward = np.array([j.pose[0, :3] for j in train])  # ego axes: the ego rotation's row 0
     seq = np.array([j.sequence for j in train])
     ts = np.array([j.timestamp for j in train], np.float64)
     origins = np.array([i for i, j in enumerate(train) if j.keyframe], np.int64)
-    index = build_traversal_index(xy, yaw, seq, ts, origins, traversal)
+    index = build_traversal_index(xy, forward, seq, ts, origins, traversal)
     return [{"frame": train[o].id,
              "traversals": [{"sequence": str(s), "frames": [train[f].id for f in fr]} for s, fr in trav]}
             for o, trav in index.items()]

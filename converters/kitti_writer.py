@@ -19,9 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from modest_bench.errors import ContractError
-from modest_bench.geometry import in_camera_fov, lidar_to_labels
+from modest_bench.geometry import lidar_to_labels
 from modest_bench.io_utils import write_bytes
 from modest_bench.kitti import GT_CLASSES, Calib, Labels, read_labels, write_calib, write_labels, write_pose, write_velodyne
+
+from .fov import label_2_mask
 
 #: output folders under DATA/training, and the extension of each
 KINDS = {"velodyne": ".bin", "calib": ".txt", "pose": ".txt", "label_2": ".txt",
@@ -63,6 +65,8 @@ class FrameJob:
     split: str = ""
     expected_points: int = 0
     plane_z_max: float | None = None  # fit a ground plane below this LiDAR z (None: no plane)
+    ego_xy: tuple | None = None  # world BEV position of the ego (the traversal rule's; None: the LiDAR's)
+    fov_rule: str = "corners-all"  # which boxes label_2 keeps (converters/fov.py)
 
     def kinds(self) -> list:
         base = ["velodyne", "calib", "pose"]
@@ -221,7 +225,7 @@ def convert_frame(job: FrameJob, root: str) -> dict:
         full = lidar_to_labels(boxes, job.calib, type=list(job.box_type), image_size=job.image_size)
         if not len(boxes):
             full = Labels.empty()
-        visible = in_camera_fov(boxes, job.calib, job.image_size)
+        visible = label_2_mask(boxes, job.calib, job.image_size, job.fov_rule)
         write_labels(paths["label_full"], full)
         write_labels(paths["label_2"], full.subset(visible))
         summary["label_2"] = _class_counts(full.subset(visible))

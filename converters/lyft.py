@@ -17,7 +17,7 @@ from modest_bench.errors import ConfigError, ContractError, DataError
 
 from .common import LYFT_CLASSES, camera_calib, collect_annotations, lidar_frame, run_conversion
 from .kitti_writer import FrameJob
-from .traversals import HEADING_TOL_DEG, TraversalParams
+from .traversals import TraversalParams
 
 #: the 13 tables both SDKs need
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
@@ -67,13 +67,32 @@ def load_lyft(raw, json_path=None):
         raise ContractError(f"the Lyft SDK cannot load the tables ({type(e).__name__}: {e})", jp) from None
 
 
-def lyft_jobs(ds, *, lidar="LIDAR_TOP", camera="CAM_FRONT", planes=False) -> list:
-    """One FrameJob a LiDAR keyframe of every scene (no id, no split yet)."""
+def read_sample_tokens(path) -> set:
+    """The sample tokens of a ``--sample-tokens`` file: one a line, blank lines skipped."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"--sample-tokens {path}: cannot read it ({e})") from None
+    tokens = {line.strip() for line in text.splitlines() if line.strip()}
+    if not tokens:
+        raise DataError(f"--sample-tokens {path}: no sample token in the file")
+    return tokens
+
+
+def lyft_jobs(ds, *, lidar="LIDAR_TOP", camera="CAM_FRONT", planes=False, sample_tokens=None) -> list:
+    """One FrameJob a LiDAR keyframe of every scene (no id, no split yet); with
+    ``sample_tokens`` (a set) only those samples."""
     # grouped from the sample table rather than walked along ``next``: a partial table
     # (the public sample holds one sample of a 126-sample scene) has dangling links
     scenes = {s["token"]: s for s in ds.scene}
     jobs = []
-    for sample in sorted(ds.sample, key=lambda r: (r["timestamp"], r["token"])):
+    samples = ds.sample
+    if sample_tokens is not None:
+        samples = [r for r in samples if r["token"] in sample_tokens]
+        if not samples:
+            raise DataError("none of the --sample-tokens is a sample of this dataset")
+    for sample in sorted(samples, key=lambda r: (r["timestamp"], r["token"])):
         scene = scenes.get(sample["scene_token"])
         if scene is None:
             raise DataError(f"sample {sample['token']}: its scene {sample['scene_token']} is not in scene.json")
@@ -90,7 +109,8 @@ def _job(ds, scene, sample, lidar, camera, planes) -> FrameJob:
     cam_sd = ds.get("sample_data", sample["data"][camera])
     lidar_cs = ds.get("calibrated_sensor", sd["calibrated_sensor_token"])
     cam_cs = ds.get("calibrated_sensor", cam_sd["calibrated_sensor_token"])
-    rot, pose = lidar_frame(lidar_cs, ds.get("ego_pose", sd["ego_pose_token"]))
+    ego = ds.get("ego_pose", sd["ego_pose_token"])
+    rot, pose = lidar_frame(lidar_cs, ego)
     centre, wlh, quat, types, anns = collect_annotations(ds.get, sample["anns"], LYFT_CLASSES)
     size = (int(cam_sd.get("width") or 0), int(cam_sd.get("height") or 0))
     if min(size) <= 0:
@@ -106,13 +126,14 @@ def _job(ds, scene, sample, lidar, camera, planes) -> FrameJob:
         box_wlh=np.array(wlh, np.float64).reshape(-1, 3),
         box_rotation=np.array(quat, np.float64).reshape(-1, 4), box_type=types,
         plane_z_max=LIDAR_Z_MAX if planes else None,
+        ego_xy=(float(ego["translation"][0]), float(ego["translation"][1])),
     )
 
 
 def convert_lyft(raw, out, *, json_path=None, axis="y", cutoff=1700.0, test_share=None,
-                 window=(0.0, 70.0), step=2.0, match_radius=3.0, heading_tol=HEADING_TOL_DEG,
-                 min_traversals=2, lidar="LIDAR_TOP", camera="CAM_FRONT", planes=False,
-                 workers=None, executor="local", ray_address=None, overwrite=False,
+                 window=(0.0, 70.0), step=2.0, match_radius=3.0, min_traversals=2,
+                 sample_tokens=None, label_2_rule="corners-all", test_frames="all",
+                 lidar="LIDAR_TOP", camera="CAM_FRONT", planes=False, workers=None, executor="local", ray_address=None, overwrite=False,
                  progress=True) -> Path:
     """Convert a raw Lyft Level 5 dataset to the converted-dataset layout of DESIGN.md.
 
@@ -127,8 +148,17 @@ def convert_lyft(raw, out, *, json_path=None, axis="y", cutoff=1700.0, test_shar
     axis, cutoff, test_share
         Geographic split: world ``axis`` < ``cutoff`` (metres) train, >= test;
         ``cutoff="auto"`` picks the cutoff giving ``test_share`` of the frames to test.
-    window, step, match_radius, heading_tol, min_traversals
-        The traversal rule (metres, degrees; see ``traversals.py``).
+    window, step, match_radius, min_traversals
+        The traversal rule (metres; see ``traversals.py``).
+    sample_tokens : path, optional
+        A file of sample tokens, one a line: convert only those samples (the authors'
+        2019 release: ``lyft_2019_train_sample_tokens.txt``). Scenes keep only their
+        listed samples.
+    label_2_rule : {"corners-all", "corners-front", "centre"}
+        Which GT boxes ``label_2`` keeps (``converters/fov.py``; the authors' Lyft rule
+        by default).
+    test_frames : {"all", "traversals"}
+        ``traversals``: the test set keeps only keyframes with traversals.
     planes : bool
         Also write RANSAC ground planes (``planes/ID.txt``).
     workers, executor, ray_address
@@ -142,12 +172,17 @@ def convert_lyft(raw, out, *, json_path=None, axis="y", cutoff=1700.0, test_shar
     Path of the DATA folder.
     """
     ds, jp = load_lyft(raw, json_path)
-    jobs = lyft_jobs(ds, lidar=lidar, camera=camera, planes=planes)
+    tokens = read_sample_tokens(sample_tokens) if sample_tokens is not None else None
+    jobs = lyft_jobs(ds, lidar=lidar, camera=camera, planes=planes, sample_tokens=tokens)
     params = TraversalParams(tuple(float(v) for v in window), float(step), float(match_radius),
-                             float(heading_tol), int(min_traversals))
+                             int(min_traversals))
+    extra = {"raw": str(Path(raw).resolve()), "lidar_channel": lidar, "camera_channel": camera}
+    if tokens is not None:
+        extra["sample_tokens"] = {"file": str(Path(sample_tokens).resolve()), "listed": len(tokens),
+                                  "found": len(jobs)}
     return run_conversion(jobs, out, source="lyft", version=jp.name, class_map=LYFT_CLASSES,
                           axis=axis, cutoff=cutoff, test_share=test_share, traversal=params,
-                          extra_meta={"raw": str(Path(raw).resolve()), "lidar_channel": lidar,
-                                      "camera_channel": camera},
+                          dataset="lyft", protocol="modest-lyft", label_2_rule=label_2_rule,
+                          test_frames=test_frames, extra_meta=extra,
                           workers=workers, executor=executor, ray_address=ray_address,
                           overwrite=overwrite, progress=progress)

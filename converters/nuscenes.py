@@ -17,10 +17,10 @@ import numpy as np
 
 from modest_bench.errors import ConfigError, ContractError, DataError
 
-from .common import NUSCENES_CLASSES, camera_calib, collect_annotations, lidar_frame, run_conversion
+from .common import NUSCENES_CLASSES, camera_calib, collect_annotations, lidar_frame, nuscenes_class, run_conversion
 from .kitti_writer import FrameJob
 from .lyft import TABLES
-from .traversals import HEADING_TOL_DEG, TraversalParams
+from .traversals import TraversalParams
 
 LIDAR_Z_MAX = -1.3  # ground-plane candidates (PROTOCOL.md, nuScenes)
 
@@ -103,10 +103,11 @@ def _job(nusc, scene, sd, camera, planes) -> FrameJob:
     cam_sd = nusc.get("sample_data", sample["data"][camera])
     lidar_cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
     cam_cs = nusc.get("calibrated_sensor", cam_sd["calibrated_sensor_token"])
-    rot, pose = lidar_frame(lidar_cs, nusc.get("ego_pose", sd["ego_pose_token"]))
+    ego = nusc.get("ego_pose", sd["ego_pose_token"])
+    rot, pose = lidar_frame(lidar_cs, ego)
     key = bool(sd["is_key_frame"])
     # sweeps carry no annotations: only keyframes are labelled
-    centre, wlh, quat, types, _ = collect_annotations(nusc.get, sample["anns"] if key else [], NUSCENES_CLASSES)
+    centre, wlh, quat, types, _ = collect_annotations(nusc.get, sample["anns"] if key else [], nuscenes_class)
     size = (int(cam_sd.get("width") or 0), int(cam_sd.get("height") or 0))
     if min(size) <= 0:
         raise DataError(f"scene {scene['name']}, sample {sample['token']}: {camera} has no width/height")
@@ -122,13 +123,14 @@ def _job(nusc, scene, sd, camera, planes) -> FrameJob:
         box_wlh=np.array(wlh, np.float64).reshape(-1, 3),
         box_rotation=np.array(quat, np.float64).reshape(-1, 4), box_type=types,
         plane_z_max=LIDAR_Z_MAX if (planes and key) else None,
+        ego_xy=(float(ego["translation"][0]), float(ego["translation"][1])),
     )
 
 
 def convert_nuscenes(raw, out, *, version=None, axis="x", cutoff=1500.0, test_share=None,
                      location="boston-seaport", sweeps=True, window=(0.0, 30.0), step=2.0,
-                     match_radius=3.0, heading_tol=HEADING_TOL_DEG, min_traversals=2,
-                     lidar="LIDAR_TOP", camera="CAM_FRONT", planes=False, workers=None,
+                     match_radius=3.0, min_traversals=2, label_2_rule="corners-front",
+                     test_frames="traversals", lidar="LIDAR_TOP", camera="CAM_FRONT", planes=False, workers=None,
                      executor="local", ray_address=None, overwrite=False, progress=True) -> Path:
     """Convert a raw nuScenes dataset to the converted-dataset layout of DESIGN.md.
 
@@ -142,8 +144,16 @@ def convert_nuscenes(raw, out, *, version=None, axis="x", cutoff=1500.0, test_sh
         Keep the scenes of this log location (None: every location).
     sweeps : bool
         Also export the non-key LiDAR sweeps for aggregation.
+    label_2_rule : str
+        Which GT boxes ``label_2`` keeps; default the authors' nuScenes rule
+        (``corners-front``: only the corners in front of the camera are projected).
+    test_frames : {"traversals", "all"}
+        ``traversals`` (default, the authors' 2,324-frame test set): the test set keeps
+        only keyframes with at least ``min_traversals`` traversals among the test
+        sequences; ``all``: every test keyframe.
     Others as :func:`modest_bench.converters.lyft.convert_lyft` (window default [0, 30] m,
-    split default world x < 1500 m).
+    split default world x < 1500 m). Classes: the devkit's ``category_to_detection_name``
+    (``NUSCENES_CLASSES``).
 
     Returns
     -------
@@ -155,9 +165,12 @@ def convert_nuscenes(raw, out, *, version=None, axis="x", cutoff=1500.0, test_sh
     if not jobs:
         raise DataError(f"{raw}: no scene at location {location!r} (pass --location)")
     params = TraversalParams(tuple(float(v) for v in window), float(step), float(match_radius),
-                             float(heading_tol), int(min_traversals))
-    return run_conversion(jobs, out, source="nuscenes", version=version, class_map=NUSCENES_CLASSES,
+                             int(min_traversals))
+    return run_conversion(jobs, out, source="nuscenes", version=version,
+                          class_map={"detection_name": "category_to_detection_name", **NUSCENES_CLASSES},
                           axis=axis, cutoff=cutoff, test_share=test_share, traversal=params,
+                          dataset="nuscenes", protocol="modest-nuscenes", label_2_rule=label_2_rule,
+                          test_frames=test_frames,
                           extra_meta={"raw": str(Path(raw).resolve()), "location": location,
                                       "sweeps": bool(sweeps), "lidar_channel": lidar,
                                       "camera_channel": camera},

@@ -217,9 +217,12 @@ def pp_scores_chunk_fast(data: Dataset, chunk, radius: float = 0.3, cache: ScanC
         index = RadiusIndex.from_scans([cache.scan(data, s, roles[s]) for s in scan_ids], radius,
                                        near=[queries[fid] for fid, _, _ in jobs])
         for fid, col, frames in jobs:
-            mask = np.zeros(len(scan_ids), bool)
-            mask[[position[s] for s in frames]] = True
-            counts[fid][:, col] = index.count(queries[fid], None if mask.all() else mask, orders[fid])
+            # a scan listed k times (first beyond k successive marks) counts k times, as
+            # the authors' concatenated traversal cloud
+            listed = np.bincount([position[s] for s in frames], minlength=len(scan_ids))
+            for k in range(1, int(listed.max()) + 1):
+                mask = listed >= k
+                counts[fid][:, col] += index.count(queries[fid], None if mask.all() else mask, orders[fid])
         del index
     return {fid: pp_score_from_counts(counts[fid]).astype(np.float32) for fid, _ in chunk}
 

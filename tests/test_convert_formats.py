@@ -26,12 +26,14 @@ LYFT_GROUP = {"car": "Car", "truck": "Truck", "bus": "Truck", "other_vehicle": "
 
 
 def nuscenes_group(name):
+    # the devkit's detection classes: stroller, wheelchair, personal_mobility and the
+    # emergency vehicles have none
     if name == "vehicle.car":
         return "Car"
-    if name in ("vehicle.truck", "vehicle.construction", "vehicle.trailer") or \
-            name.startswith("vehicle.bus.") or name.startswith("vehicle.emergency."):
+    if name in ("vehicle.truck", "vehicle.construction", "vehicle.trailer") or name.startswith("vehicle.bus."):
         return "Truck"
-    if name.startswith("human.pedestrian."):
+    if name in ("human.pedestrian.adult", "human.pedestrian.child", "human.pedestrian.construction_worker",
+                "human.pedestrian.police_officer"):
         return "Pedestrian"
     if name in ("vehicle.bicycle", "vehicle.motorcycle"):
         return "Cyclist"
@@ -111,7 +113,14 @@ def test_layout_ids_and_imagesets(src):
     assert [r["id"] for r in sorted(rows, key=lambda r: (r["sequence"], r["timestamp"]))] == \
         sorted(r["id"] for r in rows)
     keys = [r["id"] for r in rows if r["keyframe"]]
-    assert sorted(keys) == sorted(train + test)
+    test_keys = [r["id"] for r in rows if r["keyframe"] and r["split"] == "test"]
+    assert sorted(r["id"] for r in rows if r["keyframe"] and r["split"] == "train") == sorted(train)
+    meta = json.loads((root / "meta.json").read_text())
+    if src.fmt == "lyft":  # the authors' Lyft test set: every test keyframe
+        assert test == test_keys and meta["test_frames"] == "all"
+    else:  # nuScenes: only the test keyframes with >= 2 traversals among the test scenes
+        assert meta["test_frames"] == "traversals" and set(test) < set(test_keys)
+        assert meta["counts"]["frames"]["test_without_traversals"] == len(test_keys) - len(test)
     for fid in keys:
         for kind, ext in (("velodyne", ".bin"), ("label_2", ".txt"), ("label_full", ".txt"),
                           ("calib", ".txt"), ("pose", ".txt"), ("image_2", ".png")):
@@ -198,7 +207,9 @@ def test_sdk_points_in_box_are_in_converted_box(src):
 
 
 def test_label_2_is_what_the_front_camera_sees(src):
-    """Independent FOV: world centre -> ego -> real camera through the SDK, view_points."""
+    """Independent FOV: the SDK's Box moved world -> ego -> real camera, its 8 corners
+    through view_points, and the authors' 2D-box overlap test (Lyft: all corners, some
+    in front; nuScenes: the corners in front)."""
     checked = 0
     for fid in src.keyframes()[::3]:
         tokens = src.data.frames[fid]["tokens"]
@@ -209,11 +220,20 @@ def test_label_2_is_what_the_front_camera_sees(src):
         w, h = cam_sd["width"], cam_sd["height"]
         visible = []
         for ann in src.mapped_anns(fid):
-            c = np.array(ann["translation"]) - pose["translation"]
-            c = Quaternion(pose["rotation"]).inverse.rotate(c) - np.array(cam["translation"])
-            c = Quaternion(cam["rotation"]).inverse.rotate(c)
-            uv = src.view_points(c.reshape(3, 1), np.array(cam["camera_intrinsic"]), normalize=True)
-            visible.append(c[2] > 0 and 0 <= uv[0, 0] < w and 0 <= uv[1, 0] < h)
+            box = src.sdk_box(ann)
+            box.translate(-np.array(pose["translation"]))
+            box.rotate(Quaternion(pose["rotation"]).inverse)
+            box.translate(-np.array(cam["translation"]))
+            box.rotate(Quaternion(cam["rotation"]).inverse)
+            corners = box.corners()
+            front = corners[2] > 0
+            shown = corners if src.fmt == "lyft" else corners[:, front]
+            if not front.any():
+                visible.append(False)
+                continue
+            uv = src.view_points(shown, np.array(cam["camera_intrinsic"]), normalize=True)
+            x1, x2, y1, y2 = uv[0].min(), uv[0].max(), uv[1].min(), uv[1].max()
+            visible.append(bool((0 <= y1 < h or 0 < y2 <= h) and (0 <= x1 < w or 0 < x2 <= w)))
         full = read_labels(src.data.path("label_full", fid))
         l2 = read_labels(src.data.path("label_2", fid))
         assert len(l2) == sum(visible), fid
@@ -233,26 +253,31 @@ def test_split_sides_and_traversals(src):
     assert trav, "no indexed train frame"
     lo, hi = src.window
     train = set(src.data.split("train"))
+    def ego(fid):  # the SDK's ego pose of the frame's LiDAR sample_data, as the authors' oxts
+        sd = src.sdk.get("sample_data", frames[fid]["tokens"]["lidar"])
+        rec = src.sdk.get("ego_pose", sd["ego_pose_token"])
+        return np.array(rec["translation"][:2]), Quaternion(rec["rotation"]).rotation_matrix[0]
+
     for origin, ts in trav.items():
         assert origin in train and len(ts) >= 2
-        o = frames[origin]
-        h = np.array([math.cos(o["yaw"]), math.sin(o["yaw"])])
+        o_xy, o_fwd = ego(origin)
         for t in ts:
-            assert t.sequence != o["sequence"]
+            assert t.sequence != frames[origin]["sequence"]
+            assert len(t.frames) == round((hi - lo) / 2.0) + 1  # nearest + one a 2 m mark
             for f in t.frames:
-                r = frames[f]
-                assert r["split"] == "train" and r["sequence"] == t.sequence
-                d = np.subtract(r["xy"], o["xy"])
-                assert np.hypot(*d) <= hi + 3.0 + 2.0, (origin, f)  # arc length >= chord
-            assert np.subtract(frames[t.frames[0]]["xy"], o["xy"]) @ h >= lo - 3.0 - 2.0
+                assert frames[f]["split"] == "train" and frames[f]["sequence"] == t.sequence
+            n_xy, n_fwd = ego(t.frames[0])
+            assert np.hypot(*(n_xy - o_xy)) <= 3.0
+            dist = [np.hypot(*(ego(f)[0] - o_xy)) for f in t.frames[1:]]
+            assert all(d > m for d, m in zip(dist, np.arange(lo + 2.0, hi + 1e-9, 2.0)))
     # the whole index equals the brute-force rule on the same frames
     ids = [f for f, r in frames.items() if r["split"] == "train"]
-    xy = np.array([frames[f]["xy"] for f in ids])
-    yaw = np.array([frames[f]["yaw"] for f in ids])
+    xy = np.array([ego(f)[0] for f in ids])
+    fwd = np.array([ego(f)[1] for f in ids])
     seq = np.array([frames[f]["sequence"] for f in ids])
     ts_ = np.array([frames[f]["timestamp"] for f in ids])
     origins = [i for i, f in enumerate(ids) if f in train]
-    brute = traversal_index_bruteforce(xy, yaw, seq, ts_, origins, window=src.window)
+    brute = traversal_index_bruteforce(xy, fwd, seq, ts_, origins, window=src.window)
     expect = {ids[o]: [(s, [ids[k] for k in fr]) for s, fr in t] for o, t in brute.items()}
     got = {o: [(t.sequence, list(t.frames)) for t in ts] for o, ts in trav.items()}
     assert got == expect

@@ -1,5 +1,6 @@
 """Traversal index: hand-built roads with known answers, and random road networks
-against the brute-force twin (the same rule written with plain loops)."""
+against the brute-force twin (the same rule over whole sequences, mark by mark). The
+authors' own split_traintest.py runs in test_authors_code.py."""
 
 from __future__ import annotations
 
@@ -32,8 +33,8 @@ def as_plain(index):
 
 
 def test_parallel_lanes_known_answer():
-    # origin sequence a, traversals b (1 m to the side, offset by 1 m) and c; d drives the
-    # opposite way, e is 4 m away, f stops after 40 m: only b and c count
+    # origin sequence a at x = 0; b (1 m to the side, shifted 1 m) and c drive the same
+    # way, d the opposite way; e is 4 m away, f stops after 40 m
     a = straight("a", 60)
     b = straight("b", 60, y=1.0, x0=1.0)
     c = straight("c", 100, y=-1.0, x0=-20.0, spacing=1.0)
@@ -43,31 +44,52 @@ def test_parallel_lanes_known_answer():
     xy, yaw, seq, ts = stack(a, b, c, d, e, f)
     index = build_traversal_index(xy, yaw, seq, ts, [0], window=(0.0, 70.0), step=2.0)
     assert list(index) == [0]
-    got = dict((s, fr) for s, fr in index[0])
-    assert sorted(got) == ["b", "c"]
-    # b: frames at x = 1, 3, 5, ...: the station at x = 0 is nearest x = 1 (arc 0 at the
-    # projection x = 0 -> frame 0 of b is 1 m ahead), each station 2k takes frame k - 0.5
-    # rounded to the earlier one on ties: x = 1 (k=0), 1 (k=1: |2-1| = |2-3|, earlier), ...
+    got = dict((s, fr.tolist()) for s, fr in index[0])
+    assert sorted(got) == ["b", "c", "d"]
+    # b: x = 1 + 2k, nearest k = 0 (|(1, 1)| = 1.41 m); the first frame beyond the mark 2m
+    # (distance sqrt(x^2 + 1) > 2m) is x = 2m + 1 (k = m) up to the last mark 70
     off_b = 60
-    expect_b = [off_b + k for k in range(0, 35)]
-    assert got["b"].tolist() == expect_b
-    # c: 1 m spacing starting at x = -20: station x = 2k is frame 20 + 2k
+    assert got["b"] == [off_b + 0] + [off_b + k for k in range(1, 36)]
+    # c: x = -20 + k, y = -1, nearest x = 0 (k = 20); beyond the mark 2m: x = 2m (k = 20 + 2m)
     off_c = 120
-    assert got["c"].tolist() == [off_c + 20 + 2 * k for k in range(36)]
+    assert got["c"] == [off_c + 20] + [off_c + 20 + 2 * m for m in range(1, 36)]
+    # d drives -x (frame k at x = 118 - 2k): nearest x = 0 (k = 59), walked backwards in
+    # time: beyond the mark 2m the last earlier frame is x = 2m (k = 59 - m)
+    off_d = 220
+    assert got["d"] == [off_d + 59] + [off_d + 59 - m for m in range(1, 36)]
+    assert as_plain(index) == as_plain(traversal_index_bruteforce(xy, yaw, seq, ts, [0], window=(0.0, 70.0)))
 
 
-def test_min_traversals_and_heading_tolerance():
+def test_a_scan_beyond_two_marks_counts_twice():
+    # b's scans every 3 m: the scan at x = 6 is the first beyond 4 m and 5 m... with marks
+    # every 2 m, the scan at x = 3k serves each mark it is the first beyond
+    a = straight("a", 40)
+    b = straight("b", 30, y=1.0, spacing=3.0)
+    c = straight("c", 30, y=-1.0, spacing=3.0)
+    xy, yaw, seq, ts = stack(a, b, c)
+    index = build_traversal_index(xy, yaw, seq, ts, [0], window=(0.0, 30.0))
+    frames_b = dict(index[0])["b"].tolist()
+    expect = [0]
+    for m in range(2, 31, 2):  # first x = 3k with sqrt(x^2 + 1) > m
+        expect.append(next(k for k in range(30) if math.hypot(3.0 * k, 1.0) > m))
+    assert frames_b == [40 + k for k in expect]
+    assert len(frames_b) == 16 and len(set(frames_b)) < len(frames_b)  # repeats kept
+
+
+def test_min_traversals_and_coverage():
     a = straight("a", 50)
     b = straight("b", 50, y=1.0)
     xy, yaw, seq, ts = stack(a, b)
     assert build_traversal_index(xy, yaw, seq, ts, [0], window=(0, 30)) == {}
     assert list(build_traversal_index(xy, yaw, seq, ts, [0], window=(0, 30), min_traversals=1)) == [0]
-    # a 50 deg turn of b's heading is beyond the default 45 deg tolerance
+    # the heading of b does not decide whether it matches, only the walking direction:
+    # turned around, b is walked backwards from its nearest frame and runs out of frames
     yaw2 = yaw.copy()
-    yaw2[50:] = math.radians(50)
+    yaw2[50:] = math.pi
     assert build_traversal_index(xy, yaw2, seq, ts, [0], window=(0, 30), min_traversals=1) == {}
-    assert build_traversal_index(xy, yaw2, seq, ts, [0], window=(0, 30), min_traversals=1,
-                                 heading_tol=60) != {}
+    # an origin at b's far end: walked backwards, b covers the window again
+    got = build_traversal_index(xy, yaw2, seq, ts, [49], window=(0, 30), min_traversals=1)
+    assert [s for s, _ in got[49]] == ["b"] and dict(got[49])["b"][0] == 99
 
 
 def test_standing_car_takes_first_of_equal_positions():
@@ -80,7 +102,6 @@ def test_standing_car_takes_first_of_equal_positions():
     index = build_traversal_index(xy, yaw, seq, ts, [0], window=(0, 60))
     frames_b = dict(index[0])["b"].tolist()
     assert 40 + 10 in frames_b and not any(40 + k in frames_b for k in (11, 12, 13, 14))
-    assert frames_b == sorted(set(frames_b))
     assert as_plain(index) == as_plain(traversal_index_bruteforce(xy, yaw, seq, ts, [0], window=(0, 60)))
 
 
@@ -94,7 +115,7 @@ def road_network(n_seq, n_frames, seed):
         radius = 60.0 + 15 * ring + rng.normal(0, 1.0)
         rev = rng.random() < 0.3
         arc = rng.uniform(0, 60) + np.cumsum(rng.uniform(0.5, 3.5, n_frames))
-        th = arc / radius * (-1 if rev else 1)
+        th = arc / radius if not rev else (200.0 - arc) / radius  # reversed: the same arc, clockwise
         xy = centre + radius * np.column_stack([np.cos(th), np.sin(th)]) + rng.normal(0, 0.1, (n_frames, 2))
         yaw = th + (-1 if rev else 1) * math.pi / 2 + rng.normal(0, 0.05, n_frames)
         parts.append((xy, yaw, np.array([f"s{s:02d}"] * n_frames), rng.uniform(0, 1) + np.arange(n_frames)))
@@ -114,21 +135,23 @@ def test_agrees_with_bruteforce(seed, window, step, radius):
     assert as_plain(fast) == as_plain(slow), f"seed {seed} window {window}: fast and brute force differ"
 
 
-def test_every_frame_lies_in_the_window():
+def test_every_frame_passes_its_mark():
     xy, yaw, seq, ts = road_network(14, 70, 5)
-    lo, hi, r, step = 0.0, 70.0, 3.0, 2.0
     index = build_traversal_index(xy, yaw, seq, ts, np.arange(len(xy)))
     assert index
+    opposite = 0
     for o, travs in index.items():
         assert len(travs) >= 2
         h = np.array([math.cos(yaw[o]), math.sin(yaw[o])])
         for s, frames in travs:
-            assert s != seq[o] and np.all(seq[frames] == s)
-            d = xy[frames] - xy[o]
-            # the arc length along the other path bounds the straight-line distance
-            assert np.all(np.hypot(d[:, 0], d[:, 1]) <= hi + r + step), (o, s)
-            assert d[0] @ h >= lo - r - step
-            assert np.all(np.diff(ts[frames]) > 0)  # path order, no repeats
+            assert s != seq[o] and np.all(seq[frames] == s) and len(frames) == 36
+            d = np.hypot(*(xy[frames] - xy[o]).T)
+            assert d[0] <= 3.0 and np.all(d[1:] > np.arange(2.0, 71.0, 2.0))
+            way = np.sign(np.diff(ts[frames]))
+            back = h @ np.array([math.cos(yaw[frames[0]]), math.sin(yaw[frames[0]])]) <= 0
+            assert np.all(way <= 0) if back else np.all(way >= 0)  # walked backwards when opposite
+            opposite += back
+    assert opposite, "the random world has no opposite-direction traversal"
 
 
 def test_bad_parameters():
@@ -137,5 +160,5 @@ def test_bad_parameters():
         build_traversal_index(xy, yaw, seq, ts, [0], window=(10, 0))
     with pytest.raises(ConfigError, match="'step' parameter"):
         build_traversal_index(xy, yaw, seq, ts, [0], step=0)
-    assert TraversalParams().stations().tolist() == [2.0 * k for k in range(36)]
+    assert TraversalParams().marks().tolist() == [2.0 * k for k in range(1, 36)]
     assert build_traversal_index(xy, yaw, seq, ts, []) == {}

@@ -26,7 +26,7 @@ class CutoffType(click.ParamType):
         return v
 
 
-def _common(default_axis, default_cutoff, default_window):
+def _common(default_axis, default_cutoff, default_window, default_rule, default_test):
     def deco(f):
         opts = [
             click.option("--raw", type=click.Path(exists=True, file_okay=False, path_type=Path),
@@ -45,10 +45,16 @@ def _common(default_axis, default_cutoff, default_window):
                          help="One traversal scan every STEP metres of the window."),
             click.option("--match-radius", type=click.FloatRange(0, min_open=True), default=3.0,
                          show_default=True, help="Max BEV distance of another traversal's nearest pose, metres."),
-            click.option("--heading-tol", type=click.FloatRange(0, 180, min_open=True), default=45.0,
-                         show_default=True, help="Max heading difference of a traversal, degrees."),
             click.option("--min-traversals", type=click.IntRange(min=1), default=2, show_default=True,
                          help="Index a train frame only with at least this many other traversals."),
+            click.option("--label-2-rule", type=click.Choice(["corners-all", "corners-front", "centre"]),
+                         default=default_rule, show_default=True,
+                         help="Which GT boxes label_2 keeps: the authors' 2D-box overlap test on the 8 "
+                              "projected corners (corners-all: Lyft's, corners-front: nuScenes'), or "
+                              "'centre' (the box centre projects into the image)."),
+            click.option("--test-frames", type=click.Choice(["all", "traversals"]), default=default_test,
+                         show_default=True, help="'traversals': the test set keeps only keyframes with "
+                         "at least MIN_TRAVERSALS traversals (the authors' nuScenes test set)."),
             click.option("--planes/--no-planes", default=False, show_default=True,
                          help="Also write RANSAC ground planes (planes/ID.txt)."),
             click.option("--overwrite", is_flag=True, help="Rebuild OUT from scratch (needed when it holds a conversion with other "
@@ -80,6 +86,8 @@ def _run(fn, raw, out, quiet, **kw):
                f"({c['sequences']['train']} / {c['sequences']['test']} sequences, "
                f"{c['sequences']['dropped']} straddling dropped), cutoff {meta['split']['axis']} = "
                f"{meta['split']['cutoff']:g} m, {c['traversal_frames']} train frames with traversals"
+               + (f", {c['frames']['test_without_traversals']} test frames without traversals left out"
+                  if c["frames"].get("test_without_traversals") else "")
                + (f", {c['frames']['sweeps']} sweeps" if c["frames"]["sweeps"] else ""))
 
 
@@ -89,23 +97,27 @@ def convert():
 
 
 @convert.command("lyft")
-@_common("y", 1700.0, (0.0, 70.0))
+@_common("y", 1700.0, (0.0, 70.0), "corners-all", "all")
 @click.option("--json-path", type=click.Path(path_type=Path), default=None,
               help="Folder of the 13 JSON tables (default: the one folder of RAW holding them).")
-def lyft(raw, out, json_path, axis, cutoff, test_share, window, step, match_radius, heading_tol,
-         min_traversals, planes, overwrite, quiet, workers, executor, ray_address):
+@click.option("--sample-tokens", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Convert only the samples listed in this file, one token a line (the paper's set: "
+                   "the authors' lyft_2019_train_sample_tokens.txt).")
+def lyft(raw, out, json_path, sample_tokens, axis, cutoff, test_share, window, step, match_radius,
+         min_traversals, label_2_rule, test_frames, planes, overwrite, quiet, workers, executor,
+         ray_address):
     """Lyft Level 5 (LIDAR_TOP keyframes, CAM_FRONT)."""
     from ..converters.lyft import convert_lyft
 
     _check_split(cutoff, test_share)
-    _run(convert_lyft, raw, out, quiet, json_path=json_path, axis=axis, cutoff=cutoff,
-         test_share=test_share, window=window, step=step, match_radius=match_radius,
-         heading_tol=heading_tol, min_traversals=min_traversals, planes=planes,
+    _run(convert_lyft, raw, out, quiet, json_path=json_path, sample_tokens=sample_tokens, axis=axis,
+         cutoff=cutoff, test_share=test_share, window=window, step=step, match_radius=match_radius,
+         min_traversals=min_traversals, label_2_rule=label_2_rule, test_frames=test_frames, planes=planes,
          workers=workers, executor=executor, ray_address=ray_address, overwrite=overwrite)
 
 
 @convert.command("nuscenes")
-@_common("x", 1500.0, (0.0, 30.0))
+@_common("x", 1500.0, (0.0, 30.0), "corners-front", "traversals")
 @click.option("--version", "version", default=None, metavar="V",
               help="Table folder, e.g. v1.0-trainval (default: the one v1.0-* folder of RAW).")
 @click.option("--location", default="boston-seaport", show_default=True,
@@ -113,8 +125,8 @@ def lyft(raw, out, json_path, axis, cutoff, test_share, window, step, match_radi
 @click.option("--sweeps/--no-sweeps", default=True, show_default=True,
               help="Also export the non-key sweeps for traversal aggregation.")
 def nuscenes(raw, out, version, location, sweeps, axis, cutoff, test_share, window, step,
-             match_radius, heading_tol, min_traversals, planes, overwrite, quiet, workers,
-             executor, ray_address):
+             match_radius, min_traversals, label_2_rule, test_frames, planes, overwrite, quiet,
+             workers, executor, ray_address):
     """nuScenes (LIDAR_TOP keyframes and sweeps, CAM_FRONT)."""
     from ..converters.nuscenes import convert_nuscenes
 
@@ -122,6 +134,6 @@ def nuscenes(raw, out, version, location, sweeps, axis, cutoff, test_share, wind
     _run(convert_nuscenes, raw, out, quiet, version=version,
          location=None if location == "all" else location, sweeps=sweeps, axis=axis,
          cutoff=cutoff, test_share=test_share, window=window, step=step,
-         match_radius=match_radius, heading_tol=heading_tol, min_traversals=min_traversals,
-         planes=planes, workers=workers, executor=executor, ray_address=ray_address,
+         match_radius=match_radius, min_traversals=min_traversals, label_2_rule=label_2_rule,
+         test_frames=test_frames, planes=planes, workers=workers, executor=executor, ray_address=ray_address,
          overwrite=overwrite)
