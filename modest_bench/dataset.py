@@ -25,6 +25,21 @@ from .kitti import GT_CLASSES, Calib, Labels, check_frame_id, read_calib, read_l
 
 SPLITS = ("train", "test", "val")
 
+#: dataset identity -> evaluation protocol preset, for DATA written before meta.json
+#: recorded them
+PROTOCOLS = {"lyft": "modest-lyft", "nuscenes": "modest-nuscenes", "kitti": "kitti"}
+
+
+def dataset_identity(meta: dict) -> tuple[str, str]:
+    """(dataset, protocol) of a converted dataset's meta.json: its ``dataset`` and
+    ``protocol`` fields, or, for DATA converted before they existed, the guess from
+    ``source`` ("nuscenes" in it: nuScenes, else Lyft)."""
+    name = meta.get("dataset")
+    if not name:
+        name = "nuscenes" if "nuscenes" in str(meta.get("source", "")).lower() else "lyft"
+    protocol = meta.get("protocol") or PROTOCOLS.get(name, "modest-lyft")
+    return str(name), str(protocol)
+
 
 @dataclass(frozen=True)
 class Traversal:
@@ -47,6 +62,16 @@ class Dataset:
             return json.loads((self.root / "meta.json").read_text())
         except json.JSONDecodeError as e:
             raise ContractError(f"not valid JSON ({e.msg})", self.root / "meta.json") from None
+
+    @property
+    def dataset(self) -> str:
+        """The dataset's identity: "lyft", "nuscenes", "kitti" (:func:`dataset_identity`)."""
+        return dataset_identity(self.meta)[0]
+
+    @property
+    def protocol(self) -> str:
+        """The evaluation protocol preset recorded for this dataset."""
+        return dataset_identity(self.meta)[1]
 
     @cached_property
     def frames(self) -> dict:

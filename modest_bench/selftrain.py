@@ -142,8 +142,7 @@ def _data_view(ds: Dataset, view: Path, train_frames, test_frames) -> Path:
 
 
 def _default_protocol(ds: Dataset) -> str:
-    src = str(ds.meta.get("source", "")).lower()
-    return "modest-nuscenes" if "nuscenes" in src else "modest-lyft"
+    return ds.protocol
 
 
 # ----------------------------------------------------------------------------- main loop

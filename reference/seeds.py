@@ -378,8 +378,7 @@ def generate_seeds(data, out, variant: str = "modest", split: str = "train", wor
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{out} is a file; the seeds output must be a folder")
     if "ground_z_max" not in params:
-        source = str(ds.meta.get("source", "")).lower()
-        params["ground_z_max"] = ground.Z_MAX_NUSCENES if "nuscenes" in source else ground.Z_MAX_LYFT
+        params["ground_z_max"] = ground.Z_MAX_NUSCENES if ds.dataset == "nuscenes" else ground.Z_MAX_LYFT
     p = SeedParams.for_variant(variant, seed=seed, **params)
     split_ids = ds.split(split)
     if frames is None:

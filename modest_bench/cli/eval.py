@@ -38,7 +38,8 @@ def check_gt_choice(data, gt_dir, frames, split_given: bool):
 @click.option("--name", "names", multiple=True,
               help="Method name of each PRED, in order (default: the folder/file name).")
 @click.option("--protocol", "preset", type=click.Choice(["modest-lyft", "modest-nuscenes", "kitti"]),
-              default="modest-lyft", show_default=True, help="Protocol preset.")
+              default=None, help="Protocol preset (default: the one DATA/meta.json records, "
+                                 "else modest-lyft).")
 @click.option("--iou", "ious", type=float, multiple=True,
               help="IoU threshold (repeat for several); default the preset's 0.25 and 0.5.")
 @click.option("--range-mode", type=click.Choice(["hard", "soft"]), default=None,
@@ -52,6 +53,7 @@ def eval_cmd(ctx, preds, data, split, gt_dir, frames, gt_labels, json_out, names
              range_mode, latex, plots_dir, strict):
     """Score prediction folders (one ID.txt a frame) or OpenPCDet result.pkl files
     against ground truth; print the paper-style table. Predictions are validated first."""
+    from ..dataset import Dataset
     from ..evaluation import evaluate, get_protocol, latex_table, markdown_table
     from ..io_utils import write_json
 
@@ -62,7 +64,11 @@ def eval_cmd(ctx, preds, data, split, gt_dir, frames, gt_labels, json_out, names
     if len(set(labels)) != len(labels):
         raise click.BadParameter(f"method names must be distinct, got {labels}; use --name",
                                  param_hint="--name")
+    if preset is None:
+        preset = Dataset(data).protocol if data is not None else "modest-lyft"
     proto = get_protocol(preset, iou=tuple(ious) or None, range_mode=range_mode)
+    if data is not None and frames is None:
+        split, frames = _manifest_frames(preds, split, ctx.get_parameter_source("split").name != "DEFAULT", data)
     result = evaluate(dict(zip(labels, preds)), data=data, split=split, gt_dir=gt_dir, frames=frames,
                       protocol=proto, gt_labels=gt_labels, strict=strict)
     c = result["counts"]
@@ -80,6 +86,32 @@ def eval_cmd(ctx, preds, data, split, gt_dir, frames, gt_labels, json_out, names
 
         for p in plot_pr_curves(result, plots_dir):
             click.echo(f"wrote {p}")
+
+
+def _manifest_frames(preds, split, split_given, data):
+    """Label sets with a manifest.json (seeds, pseudo-labels) are scored on the frames
+    they list (every set's, when several), in the manifest's split unless --split says
+    otherwise. Returns (split, frames or None)."""
+    from ..dataset import Dataset
+    from ..evaluation.loading import manifest_frames
+
+    listed = [(p, m) for p in preds if (m := manifest_frames(p)) is not None]
+    if not listed:
+        return split, None
+    splits = {m[1] for _, m in listed if m[1]}
+    if not split_given and len(splits) == 1:
+        split = splits.pop()
+    keep = set.intersection(*(set(m[0]) for _, m in listed))
+    in_split = Dataset(data).split(split)
+    outside = sorted(keep - set(in_split))
+    if outside:
+        where = next(p for p, m in listed if outside[0] in m[0])
+        raise click.UsageError(f"{Path(where) / 'manifest.json'} lists frame {outside[0]}, which is not "
+                               f"in split '{split}' of {data} (pass --split or --frames)")
+    frames = [f for f in in_split if f in keep]
+    names = ", ".join(str(Path(p) / "manifest.json") for p, _ in listed)
+    click.echo(f"scoring the {len(frames)} frames of split '{split}' listed in {names}", err=True)
+    return split, frames
 
 
 def _default_name(p) -> str:

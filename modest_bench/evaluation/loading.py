@@ -39,6 +39,30 @@ def read_frame_list(path) -> list[str]:
     return ids
 
 
+def manifest_frames(pred) -> tuple[list[str], str | None] | None:
+    """The frames a label set's ``manifest.json`` lists (seeds, pseudo-labels) and its
+    split, or None when ``pred`` is no folder with a manifest. ``frames`` may be a list
+    of ids or a mapping id -> count; a frame the producer skipped is not listed."""
+    import json
+
+    path = Path(pred) / "manifest.json"
+    if not path.is_file():
+        return None
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ContractError(f"not valid JSON ({e})", path) from None
+    frames = manifest.get("frames") if isinstance(manifest, dict) else None
+    if not isinstance(frames, (list, dict)):
+        return None
+    ids = sorted(str(f) for f in frames)
+    for fid in ids:
+        if not FRAME_ID_RE.match(fid):
+            raise ContractError(f"bad frame id {fid!r} in 'frames'", path)
+    split = manifest.get("split")
+    return ids, split if isinstance(split, str) else None
+
+
 def _txt_ids(folder: Path) -> list[str]:
     """Ids of the ``ID.txt`` files of a folder, sorted; a bad id is an error."""
     ids = []
