@@ -93,7 +93,8 @@ def _run(fn, raw, out, quiet, **kw):
 
 @click.group()
 def convert():
-    """Re-split a raw dataset geographically, export KITTI format, index traversals."""
+    """Re-split a raw dataset geographically, export KITTI format, index traversals
+    (or import a KITTI object folder as it is)."""
 
 
 @convert.command("lyft")
@@ -137,3 +138,28 @@ def nuscenes(raw, out, version, location, sweeps, axis, cutoff, test_share, wind
          match_radius=match_radius, min_traversals=min_traversals, label_2_rule=label_2_rule,
          test_frames=test_frames, planes=planes, workers=workers, executor=executor, ray_address=ray_address,
          overwrite=overwrite)
+
+
+@convert.command("kitti")
+@click.option("--raw", type=click.Path(exists=True, file_okay=False, path_type=Path), required=True,
+              help="The KITTI object root (training/velodyne, calib, label_2, image_2; optional ImageSets/).")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="The dataset folder to write (DATA).")
+@click.option("--train-list", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Frame ids of the train split (default RAW/ImageSets/train.txt when val.txt exists).")
+@click.option("--test-list", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Frame ids of the test split (default RAW/ImageSets/val.txt; without lists every "
+                   "labelled frame is test).")
+@click.option("--overwrite", is_flag=True, help="Rebuild OUT from scratch.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@executor_options
+def kitti(raw, out, train_list, test_list, overwrite, quiet, workers, executor, ray_address):
+    """KITTI object detection, as it is (Table 3: test a Lyft/nuScenes detector on KITTI,
+    or train on KITTI's labels)."""
+    from ..converters.kitti_object import convert_kitti
+
+    data = convert_kitti(raw, out, train_list=train_list, test_list=test_list, workers=workers,
+                         executor=executor, ray_address=ray_address, overwrite=overwrite,
+                         progress=not quiet)
+    c = json.loads((data / "meta.json").read_text())["counts"]
+    click.echo(f"{data}: {c['frames']['train']} train / {c['frames']['test']} test KITTI frames, "
+               f"{sum(c['gt']['label_2'].values())} GT boxes")
