@@ -156,6 +156,7 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
                    cutoff, test_share, traversal: TraversalParams, extra_meta: dict | None = None,
                    dataset: str | None = None, protocol: str | None = None,
                    label_2_rule: str = "corners-all", test_frames: str = "all",
+                   train_frames: str = "traversals",
                    workers=None, executor="local", ray_address=None, overwrite=False,
                    progress=True) -> Path:
     """Split, number, write and index the frames an adapter collected.
@@ -179,6 +180,11 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
         ``traversals``: ImageSets/test.txt lists only the test keyframes with at least
         ``traversal.min_traversals`` traversals among the test sequences (the authors'
         nuScenes test set).
+    train_frames : {"traversals", "all"}
+        ``traversals`` (default, the authors' train sets: Lyft 11,873, nuScenes 3,985
+        frames): ImageSets/train.txt lists only the train keyframes that
+        ``traversals.jsonl`` indexes; ``all``: every train keyframe. Either way every
+        train frame stays a traversal candidate.
 
     Returns
     -------
@@ -186,9 +192,10 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     """
     out = Path(out)
     traversal.check("convert")
-    if test_frames not in ("all", "traversals"):
-        raise ConfigError(f"The 'test_frames' parameter of convert must be one of ('all', 'traversals'). "
-                          f"Got {test_frames!r} instead.")
+    for name, value in (("test_frames", test_frames), ("train_frames", train_frames)):
+        if value not in ("all", "traversals"):
+            raise ConfigError(f"The '{name}' parameter of convert must be one of ('all', 'traversals'). "
+                              f"Got {value!r} instead.")
     if axis not in ("x", "y"):
         raise ConfigError(f"The 'axis' parameter of convert must be one of ('x', 'y'). Got {axis!r} instead.")
     if not jobs:
@@ -228,7 +235,7 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
 
     plan = {"converter_version": CONVERTER_VERSION, "source": source, "version": version,
             "split": {"axis": axis, "cutoff": split.cutoff}, "traversal": traversal.to_dict(),
-            "label_2_rule": label_2_rule, "test_frames": test_frames,
+            "label_2_rule": label_2_rule, "test_frames": test_frames, "train_frames": train_frames,
             "frames": hashlib.sha256(json.dumps(
                 [[j.id, j.tokens.get("lidar"), j.lidar_path, j.plane_z_max] for j in kept]).encode()
             ).hexdigest()}
@@ -245,19 +252,23 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
              "keyframe": bool(j.keyframe)} for j in kept]
     write_jsonl(out / "frames.jsonl", rows)
     ids = {s: [j.id for j in kept if j.split == s and j.keyframe] for s in ("train", "test")}
-    test_all = len(ids["test"])
+    keyframes = {s: len(v) for s, v in ids.items()}
     if test_frames == "traversals":
         indexed = {r["frame"] for r in traversal_rows(kept, traversal, "test")}
         ids["test"] = [i for i in ids["test"] if i in indexed]
+    index_rows = traversal_rows(kept, traversal)
+    if train_frames == "traversals":
+        indexed = {r["frame"] for r in index_rows}
+        ids["train"] = [i for i in ids["train"] if i in indexed]
     for name, key in (("train", "train"), ("test", "test"), ("val", "test")):
         write_text(out / "ImageSets" / f"{name}.txt", "".join(i + "\n" for i in ids[key]))
-    index_rows = traversal_rows(kept, traversal)
     write_jsonl(out / "traversals.jsonl", index_rows)
     meta = _meta(kept, summaries, split, plan, class_map, traversal, index_rows, truncated)
-    meta["counts"]["frames"]["test"] = len(ids["test"])
-    meta["counts"]["frames"]["test_without_traversals"] = test_all - len(ids["test"])
+    for s in ("train", "test"):
+        meta["counts"]["frames"][s] = len(ids[s])
+        meta["counts"]["frames"][f"{s}_without_traversals"] = keyframes[s] - len(ids[s])
     meta.update({"dataset": dataset or source, "protocol": protocol or f"modest-{source}",
-                 "label_2_rule": label_2_rule, "test_frames": test_frames})
+                 "label_2_rule": label_2_rule, "test_frames": test_frames, "train_frames": train_frames})
     meta.update(extra_meta or {})
     # Run bookkeeping stays out of meta.json: everything downstream (PP manifest, seeds,
     # selftrain's DONE) hashes meta.json, so a no-op rerun must leave it byte-identical.

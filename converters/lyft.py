@@ -133,7 +133,7 @@ def _job(ds, scene, sample, lidar, camera, planes) -> FrameJob:
 def convert_lyft(raw, out, *, json_path=None, axis="y", cutoff=1700.0, test_share=None,
                  window=(0.0, 70.0), step=2.0, match_radius=3.0, min_traversals=2,
                  sample_tokens=None, label_2_rule="corners-all", test_frames="all",
-                 lidar="LIDAR_TOP", camera="CAM_FRONT", planes=False, workers=None, executor="local", ray_address=None, overwrite=False,
+                 train_frames="traversals", lidar="LIDAR_TOP", camera="CAM_FRONT", planes=False, workers=None, executor="local", ray_address=None, overwrite=False,
                  progress=True) -> Path:
     """Convert a raw Lyft Level 5 dataset to the converted-dataset layout of DESIGN.md.
 
@@ -159,6 +159,9 @@ def convert_lyft(raw, out, *, json_path=None, axis="y", cutoff=1700.0, test_shar
         by default).
     test_frames : {"all", "traversals"}
         ``traversals``: the test set keeps only keyframes with traversals.
+    train_frames : {"traversals", "all"}
+        ``traversals`` (default, the authors' 11,873-frame train set): the train set keeps
+        only keyframes with traversals; ``all``: every train keyframe.
     planes : bool
         Also write RANSAC ground planes (``planes/ID.txt``).
     workers, executor, ray_address
@@ -183,6 +186,6 @@ def convert_lyft(raw, out, *, json_path=None, axis="y", cutoff=1700.0, test_shar
     return run_conversion(jobs, out, source="lyft", version=jp.name, class_map=LYFT_CLASSES,
                           axis=axis, cutoff=cutoff, test_share=test_share, traversal=params,
                           dataset="lyft", protocol="modest-lyft", label_2_rule=label_2_rule,
-                          test_frames=test_frames, extra_meta=extra,
+                          test_frames=test_frames, train_frames=train_frames, extra_meta=extra,
                           workers=workers, executor=executor, ray_address=ray_address,
                           overwrite=overwrite, progress=progress)

@@ -17,7 +17,8 @@ import numpy as np
 
 from modest_bench.errors import ConfigError, ContractError, DataError
 
-from .common import NUSCENES_CLASSES, camera_calib, collect_annotations, lidar_frame, nuscenes_class, run_conversion
+from .common import (NUSCENES_CLASSES, camera_calib, collect_annotations, lidar_frame, nuscenes_class,
+                     run_conversion)
 from .kitti_writer import FrameJob
 from .lyft import TABLES
 from .traversals import TraversalParams
@@ -130,7 +131,8 @@ def _job(nusc, scene, sd, camera, planes) -> FrameJob:
 def convert_nuscenes(raw, out, *, version=None, axis="x", cutoff=1500.0, test_share=None,
                      location="boston-seaport", sweeps=True, window=(0.0, 30.0), step=2.0,
                      match_radius=3.0, min_traversals=2, label_2_rule="corners-front",
-                     test_frames="traversals", lidar="LIDAR_TOP", camera="CAM_FRONT", planes=False, workers=None,
+                     test_frames="traversals", train_frames="traversals", lidar="LIDAR_TOP",
+                     camera="CAM_FRONT", planes=False, workers=None,
                      executor="local", ray_address=None, overwrite=False, progress=True) -> Path:
     """Convert a raw nuScenes dataset to the converted-dataset layout of DESIGN.md.
 
@@ -151,6 +153,8 @@ def convert_nuscenes(raw, out, *, version=None, axis="x", cutoff=1500.0, test_sh
         ``traversals`` (default, the authors' 2,324-frame test set): the test set keeps
         only keyframes with at least ``min_traversals`` traversals among the test
         sequences; ``all``: every test keyframe.
+    train_frames : {"traversals", "all"}
+        The same for the train set (default ``traversals``, the authors' 3,985 frames).
     Others as :func:`modest_bench.converters.lyft.convert_lyft` (window default [0, 30] m,
     split default world x < 1500 m). Classes: the devkit's ``category_to_detection_name``
     (``NUSCENES_CLASSES``).
@@ -170,7 +174,7 @@ def convert_nuscenes(raw, out, *, version=None, axis="x", cutoff=1500.0, test_sh
                           class_map={"detection_name": "category_to_detection_name", **NUSCENES_CLASSES},
                           axis=axis, cutoff=cutoff, test_share=test_share, traversal=params,
                           dataset="nuscenes", protocol="modest-nuscenes", label_2_rule=label_2_rule,
-                          test_frames=test_frames,
+                          test_frames=test_frames, train_frames=train_frames,
                           extra_meta={"raw": str(Path(raw).resolve()), "location": location,
                                       "sweeps": bool(sweeps), "lidar_channel": lidar,
                                       "camera_channel": camera},

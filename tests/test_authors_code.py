@@ -93,7 +93,8 @@ def test_lyft_traversals_equal_the_authors_split_traintest(authors, tiny_lyft_ra
               for o, (_, _, trav) in valid.items()}
     got = {o: sorted((t.sequence, list(t.frames)) for t in ts) for o, ts in ds.traversals.items()}
     assert len(got) > 10 and got == expect
-    # their full test list is our test split
+    # their train list (the frames with traversals) and full test list are our splits
+    assert sorted((meta / "fw70_2m_train_idx.txt").read_text().split()) == sorted(ds.split("train"))
     test = (meta / "fw70_2m_full_test_idx.txt").read_text().split()
     assert sorted(test) == sorted(ds.split("test"))
 
@@ -128,6 +129,7 @@ def test_nuscenes_traversals_and_test_set_equal_the_authors(authors, tiny_nuscen
               for o, (_, _, trav) in valid.items() if f"{o:06d}" in train}
     got = {o: sorted((t.sequence, list(t.frames)) for t in ts) for o, ts in ds.traversals.items()}
     assert len(got) > 5 and got == expect
+    assert sorted((meta / "train_idx.txt").read_text().split()) == sorted(ds.split("train"))
     # the test set: the test keyframes with >= 2 traversals (their test_idx.txt)
     test = (meta / "test_idx.txt").read_text().split()
     assert test and sorted(test) == sorted(ds.split("test"))

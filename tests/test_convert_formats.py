@@ -114,8 +114,12 @@ def test_layout_ids_and_imagesets(src):
         sorted(r["id"] for r in rows)
     keys = [r["id"] for r in rows if r["keyframe"]]
     test_keys = [r["id"] for r in rows if r["keyframe"] and r["split"] == "test"]
-    assert sorted(r["id"] for r in rows if r["keyframe"] and r["split"] == "train") == sorted(train)
+    train_keys = [r["id"] for r in rows if r["keyframe"] and r["split"] == "train"]
     meta = json.loads((root / "meta.json").read_text())
+    # the authors' train set: the train keyframes with >= 2 traversals
+    assert meta["train_frames"] == "traversals" and sorted(train) == sorted(src.data.traversals)
+    assert set(train) < set(train_keys)
+    assert meta["counts"]["frames"]["train_without_traversals"] == len(train_keys) - len(train)
     if src.fmt == "lyft":  # the authors' Lyft test set: every test keyframe
         assert test == test_keys and meta["test_frames"] == "all"
     else:  # nuScenes: only the test keyframes with >= 2 traversals among the test scenes

@@ -11,10 +11,19 @@ from modest_bench.dataset import Dataset, dataset_identity
 
 
 def test_seeds_are_scored_on_their_manifest_frames(tiny_lyft_data, tiny_lyft_seeds, tmp_path, capsys):
-    manifest = json.loads((tiny_lyft_seeds / "manifest.json").read_text())
+    # a seeds folder whose producer skipped every third train frame (no file, not listed)
+    seeds = tmp_path / "seeds"
+    shutil.copytree(tiny_lyft_seeds, seeds)
+    manifest = json.loads((seeds / "manifest.json").read_text())
+    for fid in sorted(manifest["frames"])[::3]:
+        del manifest["frames"][fid]
+        manifest["skipped"][fid] = "skipped by the test"
+        (seeds / f"{fid}.txt").unlink()
+    (seeds / "manifest.json").write_text(json.dumps(manifest))
     train = Dataset(tiny_lyft_data).split("train")
     listed = sorted(manifest["frames"])
-    assert manifest["split"] == "train" and 0 < len(listed) < len(train), "the seeds skip no train frame"
+    assert manifest["split"] == "train" and 0 < len(listed) < len(train)
+    tiny_lyft_seeds = seeds
     out = tmp_path / "seeds.json"
     code, _, err = run_cli(["eval", tiny_lyft_seeds, "--data", tiny_lyft_data, "--json", out], capsys)
     assert code == 0, err

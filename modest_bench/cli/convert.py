@@ -55,6 +55,10 @@ def _common(default_axis, default_cutoff, default_window, default_rule, default_
             click.option("--test-frames", type=click.Choice(["all", "traversals"]), default=default_test,
                          show_default=True, help="'traversals': the test set keeps only keyframes with "
                          "at least MIN_TRAVERSALS traversals (the authors' nuScenes test set)."),
+            click.option("--train-frames", type=click.Choice(["traversals", "all"]), default="traversals",
+                         show_default=True, help="'traversals': the train set keeps only keyframes with "
+                         "at least MIN_TRAVERSALS traversals (the authors' train sets); 'all': every "
+                         "train keyframe."),
             click.option("--planes/--no-planes", default=False, show_default=True,
                          help="Also write RANSAC ground planes (planes/ID.txt)."),
             click.option("--overwrite", is_flag=True, help="Rebuild OUT from scratch (needed when it holds a conversion with other "
@@ -86,8 +90,9 @@ def _run(fn, raw, out, quiet, **kw):
                f"({c['sequences']['train']} / {c['sequences']['test']} sequences, "
                f"{c['sequences']['dropped']} straddling dropped), cutoff {meta['split']['axis']} = "
                f"{meta['split']['cutoff']:g} m, {c['traversal_frames']} train frames with traversals"
-               + (f", {c['frames']['test_without_traversals']} test frames without traversals left out"
-                  if c["frames"].get("test_without_traversals") else "")
+               + "".join(f", {c['frames'][f'{s}_without_traversals']} {s} keyframes without traversals "
+                         f"left out of ImageSets/{s}.txt" for s in ("train", "test")
+                         if c["frames"].get(f"{s}_without_traversals"))
                + (f", {c['frames']['sweeps']} sweeps" if c["frames"]["sweeps"] else ""))
 
 
@@ -105,7 +110,7 @@ def convert():
               help="Convert only the samples listed in this file, one token a line (the paper's set: "
                    "the authors' lyft_2019_train_sample_tokens.txt).")
 def lyft(raw, out, json_path, sample_tokens, axis, cutoff, test_share, window, step, match_radius,
-         min_traversals, label_2_rule, test_frames, planes, overwrite, quiet, workers, executor,
+         min_traversals, label_2_rule, test_frames, train_frames, planes, overwrite, quiet, workers, executor,
          ray_address):
     """Lyft Level 5 (LIDAR_TOP keyframes, CAM_FRONT)."""
     from ..converters.lyft import convert_lyft
@@ -113,7 +118,8 @@ def lyft(raw, out, json_path, sample_tokens, axis, cutoff, test_share, window, s
     _check_split(cutoff, test_share)
     _run(convert_lyft, raw, out, quiet, json_path=json_path, sample_tokens=sample_tokens, axis=axis,
          cutoff=cutoff, test_share=test_share, window=window, step=step, match_radius=match_radius,
-         min_traversals=min_traversals, label_2_rule=label_2_rule, test_frames=test_frames, planes=planes,
+         min_traversals=min_traversals, label_2_rule=label_2_rule, test_frames=test_frames,
+         train_frames=train_frames, planes=planes,
          workers=workers, executor=executor, ray_address=ray_address, overwrite=overwrite)
 
 
@@ -126,7 +132,7 @@ def lyft(raw, out, json_path, sample_tokens, axis, cutoff, test_share, window, s
 @click.option("--sweeps/--no-sweeps", default=True, show_default=True,
               help="Also export the non-key sweeps for traversal aggregation.")
 def nuscenes(raw, out, version, location, sweeps, axis, cutoff, test_share, window, step,
-             match_radius, min_traversals, label_2_rule, test_frames, planes, overwrite, quiet,
+             match_radius, min_traversals, label_2_rule, test_frames, train_frames, planes, overwrite, quiet,
              workers, executor, ray_address):
     """nuScenes (LIDAR_TOP keyframes and sweeps, CAM_FRONT)."""
     from ..converters.nuscenes import convert_nuscenes
@@ -136,7 +142,8 @@ def nuscenes(raw, out, version, location, sweeps, axis, cutoff, test_share, wind
          location=None if location == "all" else location, sweeps=sweeps, axis=axis,
          cutoff=cutoff, test_share=test_share, window=window, step=step,
          match_radius=match_radius, min_traversals=min_traversals, label_2_rule=label_2_rule,
-         test_frames=test_frames, planes=planes, workers=workers, executor=executor, ray_address=ray_address,
+         test_frames=test_frames, train_frames=train_frames, planes=planes, workers=workers,
+         executor=executor, ray_address=ray_address,
          overwrite=overwrite)
 
 
