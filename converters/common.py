@@ -206,7 +206,7 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     col = 0 if axis == "x" else 1
     by_seq: dict = {}
     for j in jobs:
-        by_seq.setdefault(j.sequence, []).append(j.pose[col, 3])
+        by_seq.setdefault(j.sequence, []).append(ego_xy(j)[col])  # the ego position, as the authors
     split = split_sequences({s: np.array(v) for s, v in by_seq.items()}, cutoff, axis=axis,
                             test_share=test_share)
     kept = [j for j in jobs if split.assignment[j.sequence] != "dropped"]
@@ -286,17 +286,17 @@ def traversal_rows(kept: list, traversal: TraversalParams, split: str = "train")
     """traversals.jsonl rows: the split's keyframes as origins, every frame of the split
     (sweeps included) as candidate. Positions are the ego's and the forward vector the
     first row of the ego rotation, as the authors' ``oxts`` files give them."""
-    train = [j for j in kept if j.split == split]
-    if not train:
+    frames = [j for j in kept if j.split == split]
+    if not frames:
         return []
-    xy = np.array([ego_xy(j) for j in train], np.float64)
-    forward = np.array([j.pose[0, :3] for j in train])  # ego axes: the ego rotation's row 0
-    seq = np.array([j.sequence for j in train])
-    ts = np.array([j.timestamp for j in train], np.float64)
-    origins = np.array([i for i, j in enumerate(train) if j.keyframe], np.int64)
+    xy = np.array([ego_xy(j) for j in frames], np.float64)
+    forward = np.array([j.pose[0, :3] for j in frames])  # ego axes: the ego rotation's row 0
+    seq = np.array([j.sequence for j in frames])
+    ts = np.array([j.timestamp for j in frames], np.float64)
+    origins = np.array([i for i, j in enumerate(frames) if j.keyframe], np.int64)
     index = build_traversal_index(xy, forward, seq, ts, origins, traversal)
-    return [{"frame": train[o].id,
-             "traversals": [{"sequence": str(s), "frames": [train[f].id for f in fr]} for s, fr in trav]}
+    return [{"frame": frames[o].id,
+             "traversals": [{"sequence": str(s), "frames": [frames[f].id for f in fr]} for s, fr in trav]}
             for o, trav in index.items()]
 
 

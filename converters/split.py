@@ -65,7 +65,7 @@ def split_sequences(values: dict, cutoff=1700.0, *, axis: str = "y",
     Parameters
     ----------
     values : dict sequence -> ndarray of shape (F,), metres
-        The world coordinate on ``axis`` of every frame of the sequence (the LiDAR
+        The world coordinate on ``axis`` of every frame of the sequence (the ego
         position). Frame counts weigh the automatic cutoff.
     cutoff : float or "auto"
         Metres. ``"auto"`` picks the cutoff whose test share of the kept frames is

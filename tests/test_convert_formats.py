@@ -249,8 +249,9 @@ def test_label_2_is_what_the_front_camera_sees(src):
 def test_split_sides_and_traversals(src):
     frames = src.data.frames
     seq_split = {}
-    for fid, r in frames.items():
-        coord = src.data.pose(fid)[src.axis, 3]
+    for fid, r in frames.items():  # the split is on the ego position, as the authors' oxts
+        sd = src.sdk.get("sample_data", r["tokens"]["lidar"])
+        coord = src.sdk.get("ego_pose", sd["ego_pose_token"])["translation"][src.axis]
         assert (coord < src.cutoff) == (r["split"] == "train"), fid
         assert seq_split.setdefault(r["sequence"], r["split"]) == r["split"]
     trav = src.data.traversals
