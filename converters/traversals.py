@@ -24,7 +24,8 @@ of two of them is ``cos(yaw_o - yaw_j)``, the same sign as with the heading itse
 A 1-D ``heading`` argument is taken as yaw angles.
 
 Matches are found with a k-d tree (``scipy.spatial.cKDTree``) and the marks walked in a
-numba kernel, so the index of 20,000 frames takes well under a second.
+numba kernel: the index of 20,000 frames (200,000 traversals) takes about 3 s
+(``bench/convert_speed.py``).
 :func:`traversal_index_bruteforce` applies the same rule with plain NumPy over whole
 sequences, as the independent check and the benchmark baseline.
 """
