@@ -7,7 +7,9 @@ Layout::
     DATA/training/{velodyne,label_2,label_full,calib,pose,image_2,planes}/ID.*
 
 A ``frames.jsonl`` row: ``{"id": "000123", "sequence": "s07", "timestamp": 1.5e15,
-"tokens": {...}, "xy": [x, y], "yaw": heading, "split": "train", "image_size": [w, h]}``.
+"tokens": {...}, "xy": [x, y], "ego_xy": [x, y], "yaw": heading, "split": "train",
+"image_size": [w, h], "keyframe": true}`` (``xy`` the LiDAR's world position, ``ego_xy``
+the ego vehicle's, which the split and the traversal rule use).
 """
 
 from __future__ import annotations
