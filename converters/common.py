@@ -40,7 +40,7 @@ from .split import split_sequences
 from .traversals import TraversalParams, build_traversal_index
 
 #: bumped whenever the output of the same input changes
-CONVERTER_VERSION = "2"  # 2: label angles through libm (kitti.arctan2)
+CONVERTER_VERSION = "2"  # 2: the authors' traversal, label_2 and nuScenes class rules; label angles through libm
 PLAN_FILE = ".convert_plan.json"
 #: the plan's "kind": DATA's ownership proof, the only folder --overwrite may delete
 PLAN_KIND = "modest-bench convert plan"
@@ -59,13 +59,14 @@ LYFT_CLASSES = {
     "bicycle": "Cyclist", "motorcycle": "Cyclist",
 }
 
-#: nuScenes category (a trailing ".*" matches every sub-category) -> grouped GT class
+#: nuScenes detection name (the devkit's ``category_to_detection_name``, as the authors)
+#: -> grouped GT class; stroller, wheelchair, personal_mobility and the emergency
+#: vehicles have no detection name and stay out
 NUSCENES_CLASSES = {
-    "vehicle.car": "Car",
-    "vehicle.truck": "Truck", "vehicle.bus.*": "Truck", "vehicle.emergency.*": "Truck",
-    "vehicle.construction": "Truck", "vehicle.trailer": "Truck",
-    "human.pedestrian.*": "Pedestrian",
-    "vehicle.bicycle": "Cyclist", "vehicle.motorcycle": "Cyclist",
+    "car": "Car",
+    "truck": "Truck", "bus": "Truck", "construction_vehicle": "Truck", "trailer": "Truck",
+    "pedestrian": "Pedestrian",
+    "bicycle": "Cyclist", "motorcycle": "Cyclist",
 }
 
 
@@ -79,13 +80,22 @@ def map_category(name: str, class_map: dict):
     return None
 
 
-def collect_annotations(get, tokens, class_map: dict):
+def nuscenes_class(category: str):
+    """Grouped class of a nuScenes category through the devkit's detection names."""
+    from nuscenes.eval.detection.utils import category_to_detection_name
+
+    return NUSCENES_CLASSES.get(category_to_detection_name(category))
+
+
+def collect_annotations(get, tokens, class_map):
     """World-frame boxes of the mobile classes among a sample's annotation tokens, read
-    through an SDK's ``get``. Returns (centres, sizes wlh, quaternions wxyz, classes, tokens)."""
+    through an SDK's ``get``; ``class_map`` a dict (:func:`map_category`) or a function of
+    the category name. Returns (centres, sizes wlh, quaternions wxyz, classes, tokens)."""
     centre, wlh, quat, types, kept = [], [], [], [], []
+    classify = class_map if callable(class_map) else (lambda name: map_category(name, class_map))
     for token in tokens:
         ann = get("sample_annotation", token)
-        cls = map_category(ann["category_name"], class_map)
+        cls = classify(ann["category_name"])
         if cls is None:
             continue
         centre.append(ann["translation"])
@@ -170,6 +180,9 @@ def heading(pose: np.ndarray) -> float:
 # ----------------------------------------------------------------------------- conversion
 def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dict, axis: str,
                    cutoff, test_share, traversal: TraversalParams, extra_meta: dict | None = None,
+                   dataset: str | None = None, protocol: str | None = None,
+                   label_2_rule: str = "corners-all", test_frames: str = "all",
+                   train_frames: str = "traversals",
                    workers=None, executor="local", ray_address=None, overwrite=False,
                    progress=True) -> Path:
     """Split, number, write and index the frames an adapter collected.
@@ -183,6 +196,21 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     axis, cutoff, test_share
         Geographic split (see :func:`~modest_bench.converters.split.split_sequences`).
     traversal : TraversalParams
+    dataset, protocol : str
+        The dataset's identity (``lyft``, ``nuscenes``) and its evaluation protocol
+        preset, recorded in meta.json for every later stage (default: ``source`` and
+        ``modest-<source>``).
+    label_2_rule : str
+        Which boxes ``label_2`` keeps (``converters/fov.py``).
+    test_frames : {"all", "traversals"}
+        ``traversals``: ImageSets/test.txt lists only the test keyframes with at least
+        ``traversal.min_traversals`` traversals among the test sequences (the authors'
+        nuScenes test set).
+    train_frames : {"traversals", "all"}
+        ``traversals`` (default, the authors' train sets: Lyft 11,873, nuScenes 3,985
+        frames): ImageSets/train.txt lists only the train keyframes that
+        ``traversals.jsonl`` indexes; ``all``: every train keyframe. Either way every
+        train frame stays a traversal candidate.
 
     Returns
     -------
@@ -190,6 +218,10 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     """
     out = Path(out)
     traversal.check("convert")
+    for name, value in (("test_frames", test_frames), ("train_frames", train_frames)):
+        if value not in ("all", "traversals"):
+            raise ConfigError(f"The '{name}' parameter of convert must be one of ('all', 'traversals'). "
+                              f"Got {value!r} instead.")
     if axis not in ("x", "y"):
         raise ConfigError(f"The 'axis' parameter of convert must be one of ('x', 'y'). Got {axis!r} instead.")
     if not jobs:
@@ -200,7 +232,7 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     col = 0 if axis == "x" else 1
     by_seq: dict = {}
     for j in jobs:
-        by_seq.setdefault(j.sequence, []).append(j.pose[col, 3])
+        by_seq.setdefault(j.sequence, []).append(ego_xy(j)[col])  # the ego position, as the authors
     split = split_sequences({s: np.array(v) for s, v in by_seq.items()}, cutoff, axis=axis,
                             test_share=test_share)
     kept = [j for j in jobs if split.assignment[j.sequence] != "dropped"]
@@ -210,6 +242,7 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     for i, j in enumerate(kept):
         j.id = f"{i:0{width}d}"
         j.split = split.assignment[j.sequence]
+        j.fov_rule = label_2_rule
         try:
             n, extra = source_points(j.lidar_path)
         except FileNotFoundError:
@@ -228,6 +261,7 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
 
     plan = {"kind": PLAN_KIND, "converter_version": CONVERTER_VERSION, "source": source, "version": version,
             "split": {"axis": axis, "cutoff": split.cutoff}, "traversal": traversal.to_dict(),
+            "label_2_rule": label_2_rule, "test_frames": test_frames, "train_frames": train_frames,
             "frames": hashlib.sha256(json.dumps(
                 [[j.id, j.tokens.get("lidar"), j.lidar_path, j.plane_z_max] for j in kept]).encode()
             ).hexdigest()}
@@ -239,17 +273,30 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
                            progress=progress)
 
     rows = [{"id": j.id, "sequence": j.sequence, "timestamp": j.timestamp, "tokens": j.tokens,
-             "xy": [float(j.pose[0, 3]), float(j.pose[1, 3])], "yaw": heading(j.pose),
+             "xy": [float(j.pose[0, 3]), float(j.pose[1, 3])], "ego_xy": [float(v) for v in ego_xy(j)],
+             "yaw": heading(j.pose),
              "split": j.split, "image_size": [int(j.image_size[0]), int(j.image_size[1])],
              "keyframe": bool(j.keyframe)} for j in kept]
     write_jsonl(out / "frames.jsonl", rows)
     ids = {s: [j.id for j in kept if j.split == s and j.keyframe] for s in ("train", "test")}
+    keyframes = {s: len(v) for s, v in ids.items()}
+    if test_frames == "traversals":
+        indexed = {r["frame"] for r in traversal_rows(kept, traversal, "test")}
+        ids["test"] = [i for i in ids["test"] if i in indexed]
+    index_rows = traversal_rows(kept, traversal)
+    if train_frames == "traversals":
+        indexed = {r["frame"] for r in index_rows}
+        ids["train"] = [i for i in ids["train"] if i in indexed]
     for name, key in (("train", "train"), ("test", "test"), ("val", "test")):
         write_text(out / "ImageSets" / f"{name}.txt", "".join(i + "\n" for i in ids[key]))
     write_view(out)  # DATA/openpcdet: what OpenPCDet's KITTI loader reads (see openpcdet_view.py)
-    index_rows = traversal_rows(kept, traversal)
     write_jsonl(out / "traversals.jsonl", index_rows)
     meta = _meta(kept, summaries, split, plan, class_map, traversal, index_rows, truncated)
+    for s in ("train", "test"):
+        meta["counts"]["frames"][s] = len(ids[s])
+        meta["counts"]["frames"][f"{s}_without_traversals"] = keyframes[s] - len(ids[s])
+    meta.update({"dataset": dataset or source, "protocol": protocol or f"modest-{source}",
+                 "label_2_rule": label_2_rule, "test_frames": test_frames, "train_frames": train_frames})
     meta.update(extra_meta or {})
     # Run bookkeeping stays out of meta.json: everything downstream (PP manifest, seeds,
     # selftrain's DONE) hashes meta.json, so a no-op rerun must leave it byte-identical.
@@ -258,19 +305,26 @@ def run_conversion(jobs: list, out, *, source: str, version: str, class_map: dic
     return out
 
 
-def traversal_rows(kept: list, traversal: TraversalParams) -> list:
-    """traversals.jsonl rows: train keyframes as origins, every train frame as candidate."""
-    train = [j for j in kept if j.split == "train"]
-    if not train:
+def ego_xy(job) -> tuple:
+    """World BEV position of the ego vehicle (the LiDAR's when the adapter gave none)."""
+    return tuple(job.ego_xy) if job.ego_xy is not None else (job.pose[0, 3], job.pose[1, 3])
+
+
+def traversal_rows(kept: list, traversal: TraversalParams, split: str = "train") -> list:
+    """traversals.jsonl rows: the split's keyframes as origins, every frame of the split
+    (sweeps included) as candidate. Positions are the ego's and the forward vector the
+    first row of the ego rotation, as the authors' ``oxts`` files give them."""
+    frames = [j for j in kept if j.split == split]
+    if not frames:
         return []
-    xy = np.array([[j.pose[0, 3], j.pose[1, 3]] for j in train])
-    yaw = np.array([heading(j.pose) for j in train])
-    seq = np.array([j.sequence for j in train])
-    ts = np.array([j.timestamp for j in train], np.float64)
-    origins = np.array([i for i, j in enumerate(train) if j.keyframe], np.int64)
-    index = build_traversal_index(xy, yaw, seq, ts, origins, traversal)
-    return [{"frame": train[o].id,
-             "traversals": [{"sequence": str(s), "frames": [train[f].id for f in fr]} for s, fr in trav]}
+    xy = np.array([ego_xy(j) for j in frames], np.float64)
+    forward = np.array([j.pose[0, :3] for j in frames])  # ego axes: the ego rotation's row 0
+    seq = np.array([j.sequence for j in frames])
+    ts = np.array([j.timestamp for j in frames], np.float64)
+    origins = np.array([i for i, j in enumerate(frames) if j.keyframe], np.int64)
+    index = build_traversal_index(xy, forward, seq, ts, origins, traversal)
+    return [{"frame": frames[o].id,
+             "traversals": [{"sequence": str(s), "frames": [frames[f].id for f in fr]} for s, fr in trav]}
             for o, trav in index.items()]
 
 

@@ -7,7 +7,9 @@ Layout::
     DATA/training/{velodyne,label_2,label_full,calib,pose,image_2,planes}/ID.*
 
 A ``frames.jsonl`` row: ``{"id": "000123", "sequence": "s07", "timestamp": 1.5e15,
-"tokens": {...}, "xy": [x, y], "yaw": heading, "split": "train", "image_size": [w, h]}``.
+"tokens": {...}, "xy": [x, y], "ego_xy": [x, y], "yaw": heading, "split": "train",
+"image_size": [w, h], "keyframe": true}`` (``xy`` the LiDAR's world position, ``ego_xy``
+the ego vehicle's, which the split and the traversal rule use).
 """
 
 from __future__ import annotations
@@ -24,6 +26,21 @@ from .io_utils import read_jsonl, read_text
 from .kitti import GT_CLASSES, Calib, Labels, check_frame_id, read_calib, read_labels, read_pose, read_velodyne
 
 SPLITS = ("train", "test", "val")
+
+#: dataset identity -> evaluation protocol preset, for DATA written before meta.json
+#: recorded them
+PROTOCOLS = {"lyft": "modest-lyft", "nuscenes": "modest-nuscenes", "kitti": "kitti"}
+
+
+def dataset_identity(meta: dict) -> tuple[str, str]:
+    """(dataset, protocol) of a converted dataset's meta.json: its ``dataset`` and
+    ``protocol`` fields, or, for DATA converted before they existed, the guess from
+    ``source`` ("nuscenes" in it: nuScenes, else Lyft)."""
+    name = meta.get("dataset")
+    if not name:
+        name = "nuscenes" if "nuscenes" in str(meta.get("source", "")).lower() else "lyft"
+    protocol = meta.get("protocol") or PROTOCOLS.get(name, "modest-lyft")
+    return str(name), str(protocol)
 
 
 @dataclass(frozen=True)
@@ -47,6 +64,16 @@ class Dataset:
             return json.loads(read_text(self.root / "meta.json"))
         except json.JSONDecodeError as e:
             raise ContractError(f"not valid JSON ({e.msg})", self.root / "meta.json") from None
+
+    @property
+    def dataset(self) -> str:
+        """The dataset's identity: "lyft", "nuscenes", "kitti" (:func:`dataset_identity`)."""
+        return dataset_identity(self.meta)[0]
+
+    @property
+    def protocol(self) -> str:
+        """The evaluation protocol preset recorded for this dataset."""
+        return dataset_identity(self.meta)[1]
 
     @cached_property
     def frames(self) -> dict:
