@@ -88,14 +88,9 @@ _SCAN_CACHE = ScanCache()
 EGO_BOX_NUSCENES = (-1.15, 1.75, -0.65, 0.65)
 
 
-def _is_nuscenes(ds: Dataset) -> bool:
-    # TODO(issue 13): read the dataset identity from meta.json's helper once it exists
-    return "nuscenes" in str(ds.meta.get("source", "")).lower()
-
-
 def default_ego_box(ds: Dataset):
     """The ego box removed from traversal scans by default: nuScenes' car, else none."""
-    return EGO_BOX_NUSCENES if _is_nuscenes(ds) else None
+    return EGO_BOX_NUSCENES if ds.dataset == "nuscenes" else None
 
 
 # ----------------------------------------------------------------------------- counts
