@@ -247,11 +247,16 @@ def tree_bytes(root: Path) -> dict:
             if p.is_file() and p.name not in BOOKKEEPING}
 
 
-def test_identical_conversions_write_identical_bytes(tiny_lyft_raw, tiny_lyft_data, tmp_path, capsys):
-    """Two processes, two worker counts, one answer (the session dataset ran inline)."""
-    out = tmp_path / "data"
-    res = run_cli(["convert", "lyft", "--raw", tiny_lyft_raw, "--out", out, "--workers", "2", "--quiet"], capsys)
-    assert res.code == 0, res.err[-1500:]
-    a, b = tree_bytes(tiny_lyft_data), tree_bytes(out)
+def test_identical_conversions_write_identical_bytes(tiny_lyft_raw, tmp_path, capsys):
+    """Two processes, two worker counts, one answer. Both conversions are this test's own:
+    the session dataset gains PP scores and more from other tests."""
+    runs = {}
+    for workers in ("1", "2"):
+        out = tmp_path / f"data{workers}"
+        res = run_cli(["convert", "lyft", "--raw", tiny_lyft_raw, "--out", out, "--workers", workers, "--quiet"],
+                      capsys)
+        assert res.code == 0, res.err[-1500:]
+        runs[workers] = tree_bytes(out)
+    a, b = runs["1"], runs["2"]
     assert sorted(a) == sorted(b)
     assert [k for k in a if a[k] != b[k]] == []
