@@ -189,6 +189,9 @@ def test_training_is_deterministic(scene, tmp_path):
     c = get_detector("bev", **small).train(scene, "train", labels, tmp_path / "c", seed=4)
     sa, sb, sc = (torch.load(p, weights_only=True)["state_dict"] for p in (a, b, c))
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    # byte-identical files, so self-training's DONE hashes of two identical runs match
+    # (torch.save names its zip archive after the file it writes: a temporary's random name)
+    assert a.read_bytes() == b.read_bytes()
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
     det = get_detector("bev", **small)
     det.predict(scene, "test", a, tmp_path / "pa")

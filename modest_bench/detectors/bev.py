@@ -11,6 +11,7 @@ torch is imported only here (``pip install 'modest-bench[detector]'``).
 
 from __future__ import annotations
 
+import io
 import json
 import math
 from contextlib import contextmanager
@@ -22,7 +23,7 @@ from tqdm.auto import tqdm
 from ..dataset import Dataset
 from ..errors import ConfigError, ContractError, DataError, check_param
 from ..geometry import in_camera_fov, labels_to_lidar, lidar_to_labels
-from ..io_utils import atomic_path, write_json
+from ..io_utils import write_bytes, write_json
 from ..kitti import read_labels
 from .base import rotated_nms, write_prediction_dir
 from .bev_data import Grid, aug_matrix, augment, bev_features, decode, fov_mask, make_targets
@@ -262,8 +263,11 @@ class BEVDetector:
                 "train": {"seed": int(seed), "frames": len(samples), "boxes": int(n_boxes),
                           "split": split, "config": json.dumps(self.config(), sort_keys=True)}}
         path = workdir / "bev.pt"
-        with atomic_path(path, suffix=".pt") as tmp:
-            torch.save(ckpt, tmp)
+        # through memory: torch.save names its zip archive after the file it writes, so
+        # saving to a temporary would put its random name into the checkpoint's bytes
+        buf = io.BytesIO()
+        torch.save(ckpt, buf)
+        write_bytes(path, buf.getvalue())
         write_json(workdir / "train_log.json", {"seed": int(seed), "frames": len(samples), "boxes": int(n_boxes),
                                                  "epoch_loss": log})
         return path
