@@ -185,7 +185,9 @@ def test_training_is_deterministic(scene, tmp_path):
     small = dict(FAST, epochs=1)
     labels = scene / "training" / "label_2"
     a = get_detector("bev", **small).train(scene, "train", labels, tmp_path / "a", seed=3)
-    b = get_detector("bev", **small).train(scene, "train", labels, tmp_path / "b", seed=3)
+    # device=cpu is what auto means without CUDA: the same run, the same bytes
+    dev = "cpu" if not torch.cuda.is_available() else "auto"
+    b = get_detector("bev", device=dev, **small).train(scene, "train", labels, tmp_path / "b", seed=3)
     c = get_detector("bev", **small).train(scene, "train", labels, tmp_path / "c", seed=4)
     sa, sb, sc = (torch.load(p, weights_only=True)["state_dict"] for p in (a, b, c))
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
@@ -211,6 +213,18 @@ def test_warm_start_continues_from_checkpoint(scene, trained, tmp_path):
     other = get_detector("bev", epochs=1, widths=(8, 16, 16), progress=False)
     with pytest.raises(ConfigError, match="warm start"):
         other.train(scene, "train", scene / "training" / "label_2", tmp_path / "w2", seed=0, init_checkpoint=ckpt)
+
+
+def test_device_option():
+    auto, cpu = get_detector("bev", device="auto"), get_detector("bev", device="cpu")
+    want = "cuda" if torch.cuda.is_available() else "cpu"
+    assert auto.config()["device"] == want and cpu.config()["device"] == "cpu"
+    if want == "cpu":  # same hash for resuming: auto on a CPU machine is a CPU run
+        assert auto.config() == cpu.config()
+        with pytest.raises(ConfigError, match="'cuda' but torch sees no CUDA device"):
+            get_detector("bev", device="cuda").config()
+    with pytest.raises(ConfigError, match="'device' parameter of the bev detector must be one of"):
+        get_detector("bev", device="gpu")
 
 
 # ----------------------------------------------------------------------------- bad input

@@ -41,18 +41,45 @@ def _import_torch():
     return torch
 
 
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` -> ``cuda`` when torch sees a CUDA device, else ``cpu``; ``cuda`` without one
+    is a :class:`ConfigError`. Without torch installed, ``auto`` is ``cpu``."""
+    if device == "cpu":
+        return "cpu"
+    try:
+        import torch
+    except ImportError:
+        if device == "auto":
+            return "cpu"
+        raise ConfigError("the 'bev' detector needs PyTorch: pip install 'modest-bench[detector]'") from None
+    has_cuda = bool(torch.cuda.is_available())
+    if device == "cuda" and not has_cuda:
+        raise ConfigError("The 'device' parameter of the bev detector is 'cuda' but torch sees no CUDA device "
+                          "(use -o device=cpu or device=auto)")
+    return "cuda" if has_cuda else "cpu"
+
+
 @contextmanager
-def _torch_state(torch, threads: int):
-    """Fixed thread count and deterministic kernels for the duration; restored after."""
+def _torch_state(torch, threads: int, device: str = "cpu"):
+    """Fixed thread count and deterministic kernels for the duration; restored after.
+
+    On CUDA some kernels have no deterministic variant (and cuBLAS needs an environment
+    variable set before start-up): there they warn instead of failing, and runs may differ
+    in the last bits. On CPU runs are bit-identical.
+    """
     old_threads = torch.get_num_threads()
     old_det = torch.are_deterministic_algorithms_enabled()
+    old_warn = torch.is_deterministic_algorithms_warn_only_enabled()
     torch.set_num_threads(threads)
-    torch.use_deterministic_algorithms(True)
+    torch.use_deterministic_algorithms(True, warn_only=device != "cpu")
     try:
         yield
     finally:
         torch.set_num_threads(old_threads)
-        torch.use_deterministic_algorithms(old_det)
+        torch.use_deterministic_algorithms(old_det, warn_only=old_warn)
 
 
 def _pair(name, value):
@@ -96,6 +123,9 @@ class BEVDetector:
         and ignore the loss outside that view.
     min_radius : int
         Smallest heatmap Gaussian radius, head cells.
+    device : str
+        ``auto`` (CUDA when torch sees one, else CPU), ``cpu`` or ``cuda``. CPU runs are
+        bit-reproducible; CUDA runs are seeded but may differ in the last bits.
     progress : bool
         Show tqdm bars.
     """
@@ -113,7 +143,7 @@ class BEVDetector:
                  z_range=(-3.0, 1.0), z_slices: int = 4, widths=(16, 24, 48), threads: int = 2,
                  augment: bool = True, rot_range: float = math.pi / 12, scale_range=(0.95, 1.05),
                  score_threshold: float = 0.05, nms_iou: float = 0.1, max_objects: int = 100,
-                 fov_filter: bool = True, min_radius: int = 1, progress: bool = True):
+                 fov_filter: bool = True, min_radius: int = 1, device: str = "auto", progress: bool = True):
         check_param("epochs", epochs, isinstance(epochs, int) and epochs >= 1, "an int >= 1", OWNER)
         check_param("batch_size", batch_size, isinstance(batch_size, int) and batch_size >= 1, "an int >= 1", OWNER)
         check_param("lr", lr, isinstance(lr, (int, float)) and lr > 0, "a float in (0, inf)", OWNER)
@@ -125,6 +155,7 @@ class BEVDetector:
         check_param("nms_iou", nms_iou, isinstance(nms_iou, (int, float)) and 0 < nms_iou <= 1, "a float in (0, 1]", OWNER)
         check_param("max_objects", max_objects, isinstance(max_objects, int) and max_objects >= 1, "an int >= 1", OWNER)
         check_param("min_radius", min_radius, isinstance(min_radius, int) and min_radius >= 0, "an int >= 0", OWNER)
+        check_param("device", device, device in DEVICES, "one of 'auto', 'cpu', 'cuda'", OWNER)
         check_param("rot_range", rot_range, isinstance(rot_range, (int, float)) and 0 <= rot_range <= math.pi,
                     "a float in [0, pi]", OWNER)
         try:
@@ -142,10 +173,12 @@ class BEVDetector:
         self.augment, self.rot_range, self.scale_range = bool(augment), float(rot_range), scale_range
         self.score_threshold, self.nms_iou, self.max_objects = float(score_threshold), float(nms_iou), max_objects
         self.fov_filter, self.min_radius, self.progress = bool(fov_filter), min_radius, bool(progress)
+        self.device = device
 
     def config(self) -> dict:
-        """Every option that changes a checkpoint or a prediction (not ``progress``)."""
-        return {"epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr,
+        """Every option that changes a checkpoint or a prediction (not ``progress``). The
+        device is the resolved one: ``auto`` on a CPU-only machine hashes as ``cpu``."""
+        return {"device": resolve_device(self.device), "epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr,
                 "weight_decay": self.weight_decay, "grid": self.grid.to_dict(), "widths": list(self.widths),
                 "threads": self.threads, "augment": self.augment, "rot_range": self.rot_range,
                 "scale_range": list(self.scale_range), "score_threshold": self.score_threshold,
@@ -219,7 +252,8 @@ class BEVDetector:
         rng = np.random.default_rng(seed)
         steps_per_epoch = math.ceil(len(samples) / self.batch_size)
         log = []
-        with _torch_state(torch, self.threads):
+        device = resolve_device(self.device)
+        with _torch_state(torch, self.threads, device):
             torch.manual_seed(seed)
             model = BEVNet(self.grid.channels, self.widths, self.grid.stride)
             if init_checkpoint is not None:
@@ -228,6 +262,7 @@ class BEVDetector:
                     raise ConfigError(f"warm start from {init_checkpoint}: its grid/widths differ from this "
                                       "detector's options")
                 model.load_state_dict(ck["state_dict"])
+            model.to(device)
             opt = torch.optim.AdamW(model.parameters(), lr=self.lr, weight_decay=self.weight_decay)
             sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=self.lr, total_steps=self.epochs * steps_per_epoch,
                                                         pct_start=0.3, div_factor=10.0, final_div_factor=100.0)
@@ -240,7 +275,7 @@ class BEVDetector:
                 for k in range(0, len(order), self.batch_size):
                     batch = [self._sample(samples[i], rng if self.augment else None)
                              for i in order[k:k + self.batch_size]]
-                    feats, heat, reg, mask, weight = (torch.from_numpy(np.stack(a)) for a in zip(*batch))
+                    feats, heat, reg, mask, weight = (torch.from_numpy(np.stack(a)).to(device) for a in zip(*batch))
                     heat_logits, reg_pred = model(feats)
                     loss = focal_loss(heat_logits, heat, weight.unsqueeze(1)) + reg_loss(reg_pred, reg, mask)
                     opt.zero_grad(set_to_none=True)
@@ -254,7 +289,7 @@ class BEVDetector:
                     bar.set_postfix(epoch=epoch + 1, loss=f"{total / count:.3f}")
                 log.append(total / max(count, 1))
             bar.close()
-            state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
         if not all(math.isfinite(v) for v in log):
             from ..errors import WorkError
             raise WorkError(f"bev training diverged (loss {log}); lower --lr")
@@ -283,22 +318,24 @@ class BEVDetector:
         ds = Dataset(data)
         frames = ds.split(split)
         preds = {}
-        with _torch_state(torch, self.threads):
+        device = resolve_device(self.device)
+        with _torch_state(torch, self.threads, device):
             model = BEVNet(grid.channels, tuple(ck["widths"]), grid.stride)
             try:
                 model.load_state_dict(ck["state_dict"])
             except RuntimeError as e:
                 raise ContractError(f"checkpoint does not fit the bev network: {e}", checkpoint) from None
-            model.eval()
+            model.to(device).eval()
             det = _with_grid(self, grid)
             with torch.no_grad():
                 for k in tqdm(range(0, len(frames), self.batch_size), desc="bev: predict", unit="batch",
                               leave=False, disable=not self.progress):
                     batch = [det._load_frame(ds, fid, None) for fid in frames[k:k + self.batch_size]]
                     feats = torch.from_numpy(np.stack([bev_features(fr["points"], grid) for fr in batch]))
-                    heat_logits, reg = model(feats)
+                    heat_logits, reg = model(feats.to(device))
                     heat = torch.sigmoid(heat_logits)
                     pk = peaks(heat)
+                    heat, reg, pk = heat.cpu(), reg.cpu(), pk.cpu()
                     for b, fr in enumerate(batch):
                         preds[fr["id"]] = det._frame_labels(fr, heat[b, 0].numpy(), reg[b].numpy(), pk[b, 0].numpy())
         return write_prediction_dir(out_dir, preds, frames)
