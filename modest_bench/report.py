@@ -53,6 +53,43 @@ def findings(test: dict, quality: dict, rounds: int) -> list[tuple[str, bool, st
     return out
 
 
+def round_results(work: Path) -> dict:
+    """The rounds' own test evaluations (``round_XX/eval.json``) as one evaluator result
+    with a method ``R0``, ``R1``, ... per finished round, so the evaluator's table kinds
+    show them side by side."""
+    merged = None
+    for d in sorted(Path(work).glob("round_*")):
+        ev = d / "eval.json"
+        if not ev.is_file():
+            break
+        res = json.loads(ev.read_text())
+        if merged is None:
+            merged = {"protocol": res["protocol"], "methods": {}}
+        merged["methods"][f"R{int(d.name.split('_')[-1])}"] = next(iter(res["methods"].values()))
+    return merged or {"protocol": None, "methods": {}}
+
+
+def _trend_cell(v, first, is_first: bool) -> str:
+    if v is None:
+        return "-"
+    return f"{v:.1f}" if is_first or first is None else f"{v:.1f} ({v - first:+.1f})"
+
+
+def round_trend_table(rounds: dict, rng: str = "0-80") -> str:
+    """One row a round: AP_BEV and AP_3D at both IoUs over ``rng``, and the change from R0,
+    so a fall over rounds shows at a glance."""
+    head = ["AP_BEV @ 0.25", "AP_3D @ 0.25", "AP_BEV @ 0.5", "AP_3D @ 0.5"]
+    keys = [("ap_bev_r40", "0.25"), ("ap_3d_r40", "0.25"), ("ap_bev_r40", "0.5"), ("ap_3d_r40", "0.5")]
+    lines = ["| round | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+    first = None
+    for name, m in rounds["methods"].items():
+        vals = [m[k][iou][rng] for k, iou in keys]
+        first = first or vals
+        cells = [_trend_cell(v, f, vals is first) for v, f in zip(vals, first)]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def round_curve(work: Path, metric="ap_bev_r40", iou="0.25", rng="0-80") -> list[float]:
     ys = []
     for d in sorted(Path(work).glob("round_*")):
@@ -86,7 +123,7 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
     view = work / "modest" / "data"
     frames = Dataset(view).split("train")
     labels = {"MODEST-PP seeds": seeds["modest-pp"], "MODEST seeds": seeds["modest"]}
-    for r in sorted({0, k}):
+    for r in range(k + 1):  # every round's labels: their trend is why AP rises or falls
         nxt = work / "modest" / f"round_{r + 1:02d}" / "labels"
         if nxt.is_dir():  # what selftrain itself handed on to the next round
             labels[f"after R{r}"] = nxt
@@ -116,6 +153,7 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
         bev.append(png)
 
     claims = findings(test, quality, k)
+    rounds = round_results(work / "modest")
     md = ["# modest-bench demo report", "",
           f"Dataset: `{data}` ({len(train)} train / {len(ds.split('test'))} test frames), "
           f"{k} self-training rounds. All numbers are percentages; AP is KITTI R40, single class Dynamic, "
@@ -126,6 +164,10 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
            "## The same at IoU 0.5", "", ap_table(test, "0.5"),
            "## Label quality on train: precision / recall at BEV IoU 0.25", "", label_quality_table(quality, "0.25"),
            "## Max recall per class on test (BEV IoU 0.25, 0-80 m)", "", max_recall_table(test), "",
+           "## MODEST round by round on test (0-80 m; change from R0 in brackets)", "",
+           round_trend_table(rounds), "",
+           "### AP_BEV / AP_3D at IoU 0.5 by range, per round", "", ap_table(rounds, "0.5"), "",
+           "### Max recall per class, per round (BEV IoU 0.25, 0-80 m)", "", max_recall_table(rounds), "",
            "## PP score of mobile-object points vs background (paper Fig. 4)", "",
            f"Mean PP score: objects {hist['object_mean']:.2f}, background {hist['background_mean']:.2f}.", "",
            "![PP histogram](figures/pp_histogram.png)", "",

@@ -88,3 +88,20 @@ def test_bad_options_exit_2(tmp_path):
     assert run_cli(["demo", "--preset", "huge", "--out", str(tmp_path / "x")]).code == 2
     assert run_cli(["demo", "--rounds", "-1", "--out", str(tmp_path / "x")]).code == 2
     assert not (tmp_path / "x").exists()
+
+
+def test_report_shows_every_round_per_class(demo_out):
+    """The per-round tables repeat each round's own eval.json (trend, IoU 0.5, per-class recall)."""
+    report = (demo_out / "report.md").read_text()
+    lines = report.splitlines()
+    trend = lines.index("## MODEST round by round on test (0-80 m; change from R0 in brackets)")
+    per_class = lines.index("### Max recall per class, per round (BEV IoU 0.25, 0-80 m)")
+    r0, r1 = (json.loads((demo_out / "work" / "modest" / f"round_0{r}" / "eval.json").read_text())["methods"][f"R{r}"]
+              for r in (0, 1))
+    rows = [ln for ln in lines[trend:trend + 6] if ln.startswith("| R")]
+    assert len(rows) == 2
+    b0, b1 = r0["ap_bev_r40"]["0.5"]["0-80"], r1["ap_bev_r40"]["0.5"]["0-80"]
+    assert rows[1].split("|")[3].strip() == f"{b1:.1f} ({b1 - b0:+.1f})"
+    rec = [ln for ln in lines[per_class:per_class + 6] if ln.startswith("| R1 |")][0].split("|")[2:-1]
+    classes = list(json.loads((demo_out / "eval_test.json").read_text())["protocol"]["classes"]) + ["all"]
+    assert [c.strip() for c in rec] == [f"{r1['max_recall_bev']['0.25'][c]['0-80']:.1f}" for c in classes]

@@ -157,6 +157,31 @@ def test_bev_learns_on_gt(scene, trained, tmp_path):
     assert ap > ap0 + 40, (ap, ap0)
 
 
+def _vertical_error(pred_dir, gt_dir, frames):
+    """Mean |bottom| + |top| error (m, camera y) of predictions within 1 m of a GT centre."""
+    err = []
+    for f in frames:
+        g, p = read_labels(Path(gt_dir) / f"{f}.txt"), read_labels(Path(pred_dir) / f"{f}.txt")
+        for i in range(len(p)):
+            d = np.hypot(g.loc[:, 0] - p.loc[i, 0], g.loc[:, 2] - p.loc[i, 2])
+            if len(d) and d.min() < 1.0:
+                j = int(np.argmin(d))  # camera y points down: loc is the bottom, loc - h the top
+                err.append(abs(p.loc[i, 1] - g.loc[j, 1]) + abs((p.loc[i, 1] - p.dims[i, 0]) - (g.loc[j, 1] - g.dims[j, 0])))
+    return float(np.mean(err)), len(err)
+
+
+def test_second_stage_fits_boxes_to_their_points(scene, trained, tmp_path):
+    det, ckpt, pred = trained
+    frames = (scene / "ImageSets" / "test.txt").read_text().split()
+    gt = scene / "training" / "label_2"
+    assert torch.load(ckpt, weights_only=True)["refine"] is not None
+    get_detector("bev", refine=False, **FAST).predict(scene, "test", ckpt, tmp_path / "first")
+    e1, n1 = _vertical_error(tmp_path / "first", gt, frames)
+    e2, n2 = _vertical_error(pred, gt, frames)
+    assert n1 > 20 and n2 == n1  # the same boxes in BEV, only z and height change
+    assert e2 < 0.75 * e1, (e2, e1)
+
+
 def test_predictions_follow_the_contract(scene, trained):
     _, _, pred = trained
     frames = (scene / "ImageSets" / "test.txt").read_text().split()

@@ -26,6 +26,7 @@ from ..geometry import in_camera_fov, labels_to_lidar, lidar_to_labels
 from ..io_utils import write_bytes, write_json
 from ..kitti import read_labels
 from .base import rotated_nms, write_prediction_dir
+from . import bev_refine
 from .bev_data import Grid, aug_matrix, augment, bev_features, decode, fov_mask, make_targets
 
 CHECKPOINT_FORMAT = "modest-bench-bev"
@@ -123,6 +124,10 @@ class BEVDetector:
         and ignore the loss outside that view.
     min_radius : int
         Smallest heatmap Gaussian radius, head cells.
+    refine, refine_frames : bool, int
+        The second stage (:mod:`.bev_refine`): each box's bottom and top refitted from the
+        points in and around it, by a ridge regression fitted after training on the
+        network's proposals on up to ``refine_frames`` training frames.
     device : str
         ``auto`` (CUDA when torch sees one, else CPU), ``cpu`` or ``cuda``. CPU runs are
         bit-reproducible; CUDA runs are seeded but may differ in the last bits.
@@ -143,7 +148,8 @@ class BEVDetector:
                  z_range=(-3.0, 1.0), z_slices: int = 4, widths=(16, 24, 48), threads: int = 2,
                  augment: bool = True, rot_range: float = math.pi / 12, scale_range=(0.95, 1.05),
                  score_threshold: float = 0.05, nms_iou: float = 0.1, max_objects: int = 100,
-                 fov_filter: bool = True, min_radius: int = 1, device: str = "auto", progress: bool = True):
+                 fov_filter: bool = True, min_radius: int = 1, refine: bool = True, refine_frames: int = 120,
+                 device: str = "auto", progress: bool = True):
         check_param("epochs", epochs, isinstance(epochs, int) and epochs >= 1, "an int >= 1", OWNER)
         check_param("batch_size", batch_size, isinstance(batch_size, int) and batch_size >= 1, "an int >= 1", OWNER)
         check_param("lr", lr, isinstance(lr, (int, float)) and lr > 0, "a float in (0, inf)", OWNER)
@@ -174,6 +180,9 @@ class BEVDetector:
         self.score_threshold, self.nms_iou, self.max_objects = float(score_threshold), float(nms_iou), max_objects
         self.fov_filter, self.min_radius, self.progress = bool(fov_filter), min_radius, bool(progress)
         self.device = device
+        check_param("refine_frames", refine_frames, isinstance(refine_frames, int) and refine_frames >= 1,
+                    "an int >= 1", OWNER)
+        self.refine, self.refine_frames = bool(refine), refine_frames
 
     def config(self) -> dict:
         """Every option that changes a checkpoint or a prediction (not ``progress``). The
@@ -183,7 +192,7 @@ class BEVDetector:
                 "threads": self.threads, "augment": self.augment, "rot_range": self.rot_range,
                 "scale_range": list(self.scale_range), "score_threshold": self.score_threshold,
                 "nms_iou": self.nms_iou, "max_objects": self.max_objects, "fov_filter": self.fov_filter,
-                "min_radius": self.min_radius}
+                "min_radius": self.min_radius, "refine": self.refine, "refine_frames": self.refine_frames}
 
     # ------------------------------------------------------------------ data
     def _load_frame(self, ds: Dataset, fid: str, labels_dir: Path | None):
@@ -290,12 +299,13 @@ class BEVDetector:
                 log.append(total / max(count, 1))
             bar.close()
             state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-        if not all(math.isfinite(v) for v in log):
-            from ..errors import WorkError
-            raise WorkError(f"bev training diverged (loss {log}); lower --lr")
+            if not all(math.isfinite(v) for v in log):
+                from ..errors import WorkError
+                raise WorkError(f"bev training diverged (loss {log}); lower --lr")
+            refine_coef, n_fit = self._fit_refine(torch, model, samples, device) if self.refine else (None, 0)
         ckpt = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "grid": self.grid.to_dict(),
-                "widths": list(self.widths), "state_dict": state,
-                "train": {"seed": int(seed), "frames": len(samples), "boxes": int(n_boxes),
+                "widths": list(self.widths), "state_dict": state, "refine": refine_coef,
+                "train": {"seed": int(seed), "frames": len(samples), "boxes": int(n_boxes), "refine_fit": int(n_fit),
                           "split": split, "config": json.dumps(self.config(), sort_keys=True)}}
         path = workdir / "bev.pt"
         # through memory: torch.save names its zip archive after the file it writes, so
@@ -304,14 +314,52 @@ class BEVDetector:
         torch.save(ckpt, buf)
         write_bytes(path, buf.getvalue())
         write_json(workdir / "train_log.json", {"seed": int(seed), "frames": len(samples), "boxes": int(n_boxes),
-                                                 "epoch_loss": log})
+                                                 "epoch_loss": log, "refine_fit": int(n_fit),
+                                                 "refine": refine_coef})
         return path
+
+    def _infer(self, torch, model, frames, device, grid):
+        """Yield ``(frame, lidar boxes, scores)`` of the first stage (decode, view, NMS)."""
+        from .bev_model import peaks
+
+        det = _with_grid(self, grid)
+        model.eval()
+        with torch.no_grad():
+            for k in range(0, len(frames), self.batch_size):
+                batch = frames[k:k + self.batch_size]
+                feats = torch.from_numpy(np.stack([bev_features(fr["points"], grid) for fr in batch]))
+                heat_logits, reg = model(feats.to(device))
+                heat = torch.sigmoid(heat_logits)
+                pk = peaks(heat)
+                heat, reg, pk = heat.cpu().numpy(), reg.cpu().numpy(), pk.cpu().numpy()
+                for b, fr in enumerate(batch):
+                    yield (fr, *det._frame_boxes(fr, heat[b, 0], reg[b], pk[b, 0]))
+
+    def _fit_refine(self, torch, model, samples, device):
+        """The second stage's ridge fit: the trained network's proposals on (up to
+        :attr:`refine_frames` evenly spaced) training frames, matched to their labels."""
+        step = max(1, math.ceil(len(samples) / self.refine_frames))
+        feats, targets = [], []
+        for fr, boxes, _ in self._infer(torch, model, samples[::step], device, self.grid):
+            if not len(boxes) or not len(fr["boxes"]):
+                continue
+            pf = bev_refine.PointFrame(fr["points"])
+            ground, f = bev_refine.box_features(pf, boxes)
+            m = bev_refine.match(boxes, fr["boxes"])
+            ok = (m >= 0) & np.isfinite(ground)
+            lab = fr["boxes"][m[ok]]
+            feats.append(f[ok])
+            targets.append(np.column_stack([lab[:, 2] - lab[:, 5] / 2, lab[:, 2] + lab[:, 5] / 2]) - ground[ok, None])
+        if not feats:
+            return None, 0
+        x, y = np.concatenate(feats), np.concatenate(targets)
+        return bev_refine.fit(x, y), len(x)
 
     # ------------------------------------------------------------------ predict
     def predict(self, data, split: str, checkpoint, out_dir) -> Path:
         """Write ``out_dir/ID.txt`` for every frame of ``split`` (atomically, all or nothing)."""
         torch = _import_torch()
-        from .bev_model import BEVNet, peaks
+        from .bev_model import BEVNet
 
         ck = _load_checkpoint(torch, checkpoint)
         grid = Grid.from_dict(ck["grid"])
@@ -325,22 +373,23 @@ class BEVDetector:
                 model.load_state_dict(ck["state_dict"])
             except RuntimeError as e:
                 raise ContractError(f"checkpoint does not fit the bev network: {e}", checkpoint) from None
-            model.to(device).eval()
-            det = _with_grid(self, grid)
-            with torch.no_grad():
-                for k in tqdm(range(0, len(frames), self.batch_size), desc="bev: predict", unit="batch",
-                              leave=False, disable=not self.progress):
-                    batch = [det._load_frame(ds, fid, None) for fid in frames[k:k + self.batch_size]]
-                    feats = torch.from_numpy(np.stack([bev_features(fr["points"], grid) for fr in batch]))
-                    heat_logits, reg = model(feats.to(device))
-                    heat = torch.sigmoid(heat_logits)
-                    pk = peaks(heat)
-                    heat, reg, pk = heat.cpu(), reg.cpu(), pk.cpu()
-                    for b, fr in enumerate(batch):
-                        preds[fr["id"]] = det._frame_labels(fr, heat[b, 0].numpy(), reg[b].numpy(), pk[b, 0].numpy())
+            model.to(device)
+            coef = ck.get("refine") if self.refine else None
+            loaded = (self._load_frame(ds, fid, None) for fid in frames)
+            bar = tqdm(total=len(frames), desc="bev: predict", unit="frame", leave=False, disable=not self.progress)
+            for k in range(0, len(frames), self.batch_size):
+                batch = [next(loaded) for _ in frames[k:k + self.batch_size]]
+                for fr, boxes, scores in self._infer(torch, model, batch, device, grid):
+                    if coef is not None and len(boxes):
+                        ground, f = bev_refine.box_features(bev_refine.PointFrame(fr["points"]), boxes)
+                        boxes = bev_refine.refine(boxes, ground, f, coef)
+                    preds[fr["id"]] = self._frame_labels(fr, boxes, scores)
+                bar.update(len(batch))
+            bar.close()
         return write_prediction_dir(out_dir, preds, frames)
 
-    def _frame_labels(self, fr, heat, reg, pk):
+    def _frame_boxes(self, fr, heat, reg, pk):
+        """First-stage boxes of one frame: peaks decoded, kept in the camera's view, NMS."""
         boxes, scores = decode(heat, reg, pk, self.grid, self.score_threshold, self.max_objects)
         if self.fov_filter and fr["image_size"] is not None and len(boxes):
             keep = in_camera_fov(boxes, fr["calib"], fr["image_size"])
@@ -348,6 +397,9 @@ class BEVDetector:
         if len(boxes):
             keep = rotated_nms(boxes[:, [0, 1, 3, 4, 6]], scores, self.nms_iou)
             boxes, scores = boxes[keep], scores[keep]
+        return boxes, scores
+
+    def _frame_labels(self, fr, boxes, scores):
         labels = lidar_to_labels(boxes, fr["calib"], score=np.clip(scores, 0.0, 1.0), image_size=fr["image_size"])
         # the observation angle with scalar libm (see bev_data.decode: bit-reproducible files)
         labels.alpha = np.array([ry - math.atan2(x, z) for ry, x, z in

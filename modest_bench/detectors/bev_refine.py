@@ -1,0 +1,163 @@
+"""Second stage of the ``bev`` detector: each proposal's bottom and top refitted from the
+LiDAR points in and around it, as PointRCNN's second stage refines a proposal from its
+inner points (here with a few point statistics and a ridge regression, fitted in closed
+form, so it costs seconds on a CPU).
+
+Why: the BEV head sees height only through a few slices of counts, so its z and height
+regress towards the mean box of its labels. In self-training that mean is what the next
+round learns from, so small vertical errors compound round after round (3D AP falls while
+BEV AP rises). The points fix both ends of a box: a mobile object stands on the ground
+(the lowest returns around it) and reaches at least as high as its highest return. The
+regression learns from the labels how the box ends relate to those measurements (GT boxes
+reach above the highest return at range; fitted seed boxes end at it), so it does not
+impose one world's habits.
+
+No torch here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+#: ground cells (m) and how far around a box its ground is looked for (m)
+GROUND_CELL = 1.0
+GROUND_RING = 2.0
+#: the low percentile of the cells' lowest returns taken as the ground under a box
+GROUND_PERCENTILE = 20.0
+#: footprint margin (m) for a box's inner points, and the band above the ground they may
+#: occupy (below: ground returns; above: overhanging trees, signs)
+INNER_MARGIN = 0.15
+INNER_BAND = (0.15, 4.5)
+#: ridge penalty and the fewest matched proposals worth a fit
+RIDGE = 1.0
+MIN_FIT = 20
+#: feature names, in order (documented in :func:`box_features`)
+FEATURES = ("one", "pred_bottom", "pred_top", "has_points", "points_bottom", "points_top", "log_points",
+            "range")
+
+
+class PointFrame:
+    """One scan's points, indexed for per-box queries (ground cells and a BEV k-d tree)."""
+
+    def __init__(self, points: np.ndarray):
+        pts = np.asarray(points, np.float64)[:, :3]
+        self.points = pts
+        if len(pts):
+            self.origin = pts[:, :2].min(0)
+            ij = np.floor((pts[:, :2] - self.origin) / GROUND_CELL).astype(np.int64)
+            self.shape = tuple(ij.max(0) + 1)
+            zmin = np.full(self.shape[0] * self.shape[1], np.inf)
+            np.minimum.at(zmin, ij[:, 0] * self.shape[1] + ij[:, 1], pts[:, 2])
+            self.zmin = zmin.reshape(self.shape)
+            self.tree = cKDTree(pts[:, :2])
+        else:
+            self.tree = None
+
+    def ground(self, box) -> float:
+        """Ground height under ``box`` (NaN when no return lies near it)."""
+        if self.tree is None:
+            return math.nan
+        reach = 0.5 * math.hypot(box[3], box[4]) + GROUND_RING
+        lo = np.floor((np.asarray(box[:2]) - reach - self.origin) / GROUND_CELL).astype(np.int64)
+        hi = np.floor((np.asarray(box[:2]) + reach - self.origin) / GROUND_CELL).astype(np.int64) + 1
+        lo, hi = np.maximum(lo, 0), np.minimum(hi, self.shape)
+        if np.any(hi <= lo):
+            return math.nan
+        cells = self.zmin[lo[0]:hi[0], lo[1]:hi[1]].ravel()
+        cells = cells[np.isfinite(cells)]
+        if not len(cells):
+            return math.nan
+        return float(np.percentile(cells, GROUND_PERCENTILE))
+
+    def inner_z(self, box, ground: float) -> np.ndarray:
+        """z of the returns inside ``box``'s footprint (plus a margin), in the band above ``ground``."""
+        if self.tree is None:
+            return np.zeros(0)
+        idx = self.tree.query_ball_point(box[:2], 0.5 * math.hypot(box[3], box[4]) + INNER_MARGIN)
+        if not idx:
+            return np.zeros(0)
+        p = self.points[np.sort(np.asarray(idx, np.int64))]
+        c, s = math.cos(box[6]), math.sin(box[6])
+        dx, dy = p[:, 0] - box[0], p[:, 1] - box[1]
+        u, v = dx * c + dy * s, -dx * s + dy * c
+        ok = ((np.abs(u) <= box[3] / 2 + INNER_MARGIN) & (np.abs(v) <= box[4] / 2 + INNER_MARGIN)
+              & (p[:, 2] >= ground + INNER_BAND[0]) & (p[:, 2] <= ground + INNER_BAND[1]))
+        return p[ok, 2]
+
+
+def box_features(frame: PointFrame, boxes: np.ndarray):
+    """Per box: the ground under it and the features of :data:`FEATURES`, all heights
+    relative to that ground (so a hill or a sensor mounted higher changes nothing).
+
+    ``pred_bottom``/``pred_top``: the proposal's own ends; ``points_bottom``/``points_top``:
+    lowest/highest inner return (the proposal's ends where there is none, with
+    ``has_points`` 0); ``log_points``: log1p of their count; ``range``: BEV distance / 50 m.
+
+    Returns ``(ground (K,), features (K, F))``; a box without ground near it gets NaN ground.
+    """
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    ground = np.full(len(boxes), np.nan)
+    feats = np.zeros((len(boxes), len(FEATURES)))
+    for k, b in enumerate(boxes):
+        g = frame.ground(b)
+        ground[k] = g
+        if not math.isfinite(g):
+            continue
+        bottom, top = b[2] - b[5] / 2 - g, b[2] + b[5] / 2 - g
+        z = frame.inner_z(b, g)
+        has = len(z) > 0
+        feats[k] = (1.0, bottom, top, float(has), (z.min() - g) if has else bottom, (z.max() - g) if has else top,
+                    math.log1p(len(z)), math.hypot(b[0], b[1]) / 50.0)
+    return ground, feats
+
+
+def fit(features: np.ndarray, targets: np.ndarray) -> list | None:
+    """Ridge fits of (bottom, top) above the ground; ``None`` when too few samples.
+
+    ``features`` (M, F), ``targets`` (M, 2). The intercept is not penalised. Returns two
+    lists of F coefficients (plain floats, so they live in a weights-only checkpoint).
+    """
+    x, y = np.asarray(features, np.float64), np.asarray(targets, np.float64)
+    if len(x) < MIN_FIT:
+        return None
+    pen = np.full(x.shape[1], RIDGE)
+    pen[0] = 0.0
+    a = x.T @ x + np.diag(pen)
+    coef = np.linalg.solve(a, x.T @ y)
+    return [[float(v) for v in coef[:, 0]], [float(v) for v in coef[:, 1]]]
+
+
+def refine(boxes: np.ndarray, ground: np.ndarray, features: np.ndarray, coef) -> np.ndarray:
+    """Boxes with z and height from the fitted ends; unchanged where ``coef`` is None or a
+    box has no ground. Heights stay >= 0.2 m."""
+    out = np.array(boxes, np.float64).reshape(-1, 7)
+    if coef is None or not len(out):
+        return out
+    ok = np.isfinite(ground)
+    w = np.asarray(coef, np.float64)
+    bottom = features[ok] @ w[0]
+    top = np.maximum(features[ok] @ w[1], bottom + 0.2)
+    out[ok, 2] = ground[ok] + (bottom + top) / 2
+    out[ok, 5] = top - bottom
+    return out
+
+
+def match(proposals: np.ndarray, labels: np.ndarray, max_dist: float = 1.0) -> np.ndarray:
+    """For each proposal, the index of the nearest label centre within ``max_dist`` (BEV),
+    or -1; each label is taken at most once, nearest first."""
+    p, q = np.asarray(proposals).reshape(-1, 7), np.asarray(labels).reshape(-1, 7)
+    out = np.full(len(p), -1, np.int64)
+    if not len(p) or not len(q):
+        return out
+    d = np.linalg.norm(p[:, None, :2] - q[None, :, :2], axis=2)
+    used = np.zeros(len(q), bool)
+    for flat in np.argsort(d, axis=None, kind="mergesort"):
+        i, j = divmod(int(flat), len(q))
+        if d[i, j] > max_dist:
+            break
+        if out[i] < 0 and not used[j]:
+            out[i], used[j] = j, True
+    return out

@@ -1,0 +1,85 @@
+"""The bev detector's second stage (NumPy only): ground and inner points against brute
+force, the ridge fit against NumPy's least squares, refinement on a hand-made scene."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from modest_bench.detectors import bev_refine as br
+from modest_bench.geometry import points_in_boxes
+
+
+def _scene(rng, ground=-1.7, box=(12.0, 3.0, -0.95, 4.0, 1.8, 1.5, 0.4)):
+    """Flat ground at ``ground`` with 2 cm noise, and a car whose returns fill its box."""
+    g = rng.uniform([0, -20], [40, 20], size=(20000, 2))
+    gz = ground + rng.normal(0, 0.02, len(g))
+    b = np.array(box)
+    local = rng.uniform(-0.5, 0.5, size=(800, 3)) * b[3:6]
+    c, s = math.cos(b[6]), math.sin(b[6])
+    car = np.column_stack([b[0] + local[:, 0] * c - local[:, 1] * s, b[1] + local[:, 0] * s + local[:, 1] * c,
+                           b[2] + local[:, 2]])
+    return np.vstack([np.column_stack([g, gz]), car]), b
+
+
+def test_ground_and_inner_points_match_brute_force():
+    rng = np.random.default_rng(0)
+    pts, box = _scene(rng)
+    pf = br.PointFrame(pts)
+    g = pf.ground(box)
+    assert abs(g - (-1.7)) < 0.05
+    z = pf.inner_z(box, g)
+    grown = box.copy()
+    grown[3:5] += 2 * br.INNER_MARGIN
+    grown[5] = 20.0  # no vertical limit: the band is checked below
+    inside = points_in_boxes(pts, grown[None])[:, 0]
+    band = (pts[:, 2] >= g + br.INNER_BAND[0]) & (pts[:, 2] <= g + br.INNER_BAND[1])
+    assert np.array_equal(np.sort(z), np.sort(pts[inside & band, 2]))
+    assert z.min() >= g + br.INNER_BAND[0] and len(z) > 600
+    # nothing near: no ground
+    assert math.isnan(pf.ground(np.array([500.0, 500.0, 0, 4, 2, 1.5, 0])))
+    assert math.isnan(br.PointFrame(np.zeros((0, 3))).ground(box))
+
+
+def test_fit_matches_least_squares_and_recovers_a_linear_law():
+    rng = np.random.default_rng(1)
+    x = np.column_stack([np.ones(500), rng.normal(size=(500, len(br.FEATURES) - 1))])
+    w = rng.normal(size=(len(br.FEATURES), 2))
+    y = x @ w
+    coef = np.array(br.fit(x, y)).T
+    # the ridge solution, computed independently: augmented least squares
+    pen = np.sqrt(np.r_[0.0, np.full(x.shape[1] - 1, br.RIDGE)])
+    xa, ya = np.vstack([x, np.diag(pen)]), np.vstack([y, np.zeros((x.shape[1], 2))])
+    np.testing.assert_allclose(coef, np.linalg.lstsq(xa, ya, rcond=None)[0], atol=1e-9)
+    np.testing.assert_allclose(coef, w, atol=0.02)
+    assert br.fit(x[:br.MIN_FIT - 1], y[:br.MIN_FIT - 1]) is None
+
+
+def test_refine_puts_a_drifted_box_back_on_the_ground():
+    rng = np.random.default_rng(2)
+    pts, box = _scene(rng)
+    pf = br.PointFrame(pts)
+    drifted = box.copy()
+    drifted[2] += 0.4  # floats 0.4 m up and is 0.5 m too short
+    drifted[5] -= 0.5
+    ground, f = br.box_features(pf, drifted[None])
+    # a law "bottom on the ground, top at the highest return": what fitted seed boxes obey
+    coef = [[0.0] * len(br.FEATURES), [0.0] * len(br.FEATURES)]
+    coef[1][br.FEATURES.index("points_top")] = 1.0
+    out = br.refine(drifted[None], ground, f, coef)[0]
+    assert abs((out[2] - out[5] / 2) - (-1.7)) < 0.05
+    assert abs((out[2] + out[5] / 2) - (box[2] + box[5] / 2)) < 0.05
+    np.testing.assert_array_equal(out[[0, 1, 3, 4, 6]], drifted[[0, 1, 3, 4, 6]])
+    np.testing.assert_array_equal(br.refine(drifted[None], ground, f, None)[0], drifted)
+
+
+def test_match_is_nearest_first_one_to_one():
+    p = np.zeros((3, 7))
+    q = np.zeros((2, 7))
+    p[:, 0] = [0.0, 0.3, 5.0]
+    q[:, 0] = [0.25, 0.9]
+    m = br.match(p, q)
+    # brute force: 0.3->0.25 is the nearest pair; 0.0 then takes 0.9 (0.9 m); 5.0 is too far
+    assert m.tolist() == [1, 0, -1]
+    assert br.match(p, q[:0]).tolist() == [-1, -1, -1]
