@@ -37,9 +37,26 @@ def test_ground_and_inner_points_match_brute_force():
     band = (pts[:, 2] >= g + br.INNER_BAND[0]) & (pts[:, 2] <= g + br.INNER_BAND[1])
     assert np.array_equal(np.sort(z), np.sort(pts[inside & band, 2]))
     assert z.min() >= g + br.INNER_BAND[0] and len(z) > 600
-    # nothing near: no ground
-    assert math.isnan(pf.ground(np.array([500.0, 500.0, 0, 4, 2, 1.5, 0])))
+    # far from any return, the frame's ground plane is extrapolated; an empty scan has none
+    assert abs(pf.ground(np.array([90.0, 0.0, 0, 4, 2, 1.5, 0])) - (-1.7)) < 0.05
     assert math.isnan(br.PointFrame(np.zeros((0, 3))).ground(box))
+
+
+def test_ground_plane_follows_a_slope_under_the_objects():
+    """A 3 % slope with walls and cars on it: the plane is the road's, not the objects'."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform([0, -30], [60, 30], size=(30000, 2))
+    road = -1.8 + 0.03 * xy[:, 0]
+    pts = [np.column_stack([xy, road + rng.normal(0, 0.02, len(xy))])]
+    for k in range(15):  # objects up to 3 m tall, covering a good part of the near cells
+        c = rng.uniform([5, -25], [40, 25])
+        blob = c + rng.uniform(-2, 2, size=(3000, 2))
+        pts.append(np.column_stack([blob, -1.8 + 0.03 * blob[:, 0] + rng.uniform(0.3, 3.0, len(blob))]))
+    pf = br.PointFrame(np.vstack(pts))
+    # the cells' lowest returns sit ~1.5 sigma of the 2 cm noise below the road
+    assert abs(pf.plane[0] - (-1.8)) < 0.05 and abs(pf.plane[1] - 0.03) < 0.002 and abs(pf.plane[2]) < 0.002
+    for x in (10.0, 55.0, 75.0):  # 75 m: beyond the returns, extrapolated
+        assert abs(pf.ground(np.array([x, 0.0, 0, 4, 2, 1.5, 0])) - (-1.8 + 0.03 * x)) < 0.05
 
 
 def test_fit_matches_least_squares_and_recovers_a_linear_law():

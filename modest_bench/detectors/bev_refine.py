@@ -25,8 +25,11 @@ from scipy.spatial import cKDTree
 #: ground cells (m) and how far around a box its ground is looked for (m)
 GROUND_CELL = 1.0
 GROUND_RING = 2.0
-#: the low percentile of the cells' lowest returns taken as the ground under a box
-GROUND_PERCENTILE = 20.0
+#: the frame's ground plane is fitted to the lowest return of the cells within this
+#: range (m): beyond it a scan rarely hits the road, so the plane is extrapolated there
+PLANE_RANGE = 40.0
+#: a cell whose lowest return lies within this of the plane (m) is a ground cell
+GROUND_BAND = 0.2
 #: footprint margin (m) for a box's inner points, and the band above the ground they may
 #: occupy (below: ground returns; above: overhanging trees, signs)
 INNER_MARGIN = 0.15
@@ -53,24 +56,48 @@ class PointFrame:
             np.minimum.at(zmin, ij[:, 0] * self.shape[1] + ij[:, 1], pts[:, 2])
             self.zmin = zmin.reshape(self.shape)
             self.tree = cKDTree(pts[:, :2])
+            self.plane = self._fit_plane()
         else:
-            self.tree = None
+            self.tree, self.plane = None, None
+
+    def _fit_plane(self):
+        """``(a, b, c)`` of ``z = a + b x + c y`` through the ground cells, or None.
+
+        Starts from the lowest third of the cells' lowest returns (walls and cars stand
+        above the road) and refits to the cells within :data:`GROUND_BAND` of the plane."""
+        i, j = np.nonzero(np.isfinite(self.zmin))
+        xy = self.origin + (np.column_stack([i, j]) + 0.5) * GROUND_CELL
+        z = self.zmin[i, j]
+        near = np.hypot(xy[:, 0], xy[:, 1]) < PLANE_RANGE
+        xy, z = xy[near], z[near]
+        if len(z) < 10:
+            return None
+        a = np.column_stack([np.ones(len(z)), xy])
+        use = z <= np.percentile(z, 33.0)
+        coef = None
+        for _ in range(4):
+            if use.sum() < 10:
+                break
+            coef = np.linalg.lstsq(a[use], z[use], rcond=None)[0]
+            use = np.abs(z - a @ coef) < GROUND_BAND
+        return None if coef is None else tuple(float(v) for v in coef)
 
     def ground(self, box) -> float:
-        """Ground height under ``box`` (NaN when no return lies near it)."""
-        if self.tree is None:
+        """Ground height under ``box``: the frame's plane there, moved to the median of the
+        ground cells around the box where there are any (a local slope or kerb). NaN
+        without a plane."""
+        if self.plane is None:
             return math.nan
+        g = self.plane[0] + self.plane[1] * box[0] + self.plane[2] * box[1]
         reach = 0.5 * math.hypot(box[3], box[4]) + GROUND_RING
         lo = np.floor((np.asarray(box[:2]) - reach - self.origin) / GROUND_CELL).astype(np.int64)
         hi = np.floor((np.asarray(box[:2]) + reach - self.origin) / GROUND_CELL).astype(np.int64) + 1
         lo, hi = np.maximum(lo, 0), np.minimum(hi, self.shape)
         if np.any(hi <= lo):
-            return math.nan
-        cells = self.zmin[lo[0]:hi[0], lo[1]:hi[1]].ravel()
-        cells = cells[np.isfinite(cells)]
-        if not len(cells):
-            return math.nan
-        return float(np.percentile(cells, GROUND_PERCENTILE))
+            return float(g)
+        cells = self.zmin[lo[0]:hi[0], lo[1]:hi[1]].ravel() - g
+        cells = cells[np.abs(cells) < GROUND_BAND]
+        return float(g + np.median(cells)) if len(cells) else float(g)
 
     def inner_z(self, box, ground: float) -> np.ndarray:
         """z of the returns inside ``box``'s footprint (plus a margin), in the band above ``ground``."""
