@@ -7,9 +7,12 @@ import json
 from pathlib import Path
 
 
+import numpy as np
+
 from .dataset import Dataset
 from .evaluation.tables import table_rows
 from .io_utils import write_json, write_text
+from .kitti import read_labels
 
 
 def _markdown(result: dict, kind: str, iou: str, first: str) -> str:
@@ -32,6 +35,48 @@ def max_recall_table(result: dict, iou: str = "0.25") -> str:
     return _markdown(result, "max_recall", iou, "method")
 
 
+def label_heights(data, labels: dict, frames, ranges=((0, 30), (30, 50), (50, 80)), max_dist: float = 1.0) -> dict:
+    """Vertical errors of label sets against GT: ``{name: {"lo-hi": {"bottom", "height", "n"}}}``.
+
+    Each label box is paired with the nearest GT box of its frame whose BEV centre lies
+    within ``max_dist`` m (camera x, z); ``bottom`` is the mean signed error of its bottom
+    (m, positive: floats above the GT bottom), ``height`` that of its height; ranges are
+    the GT box's camera z. This is what BEV precision/recall cannot show: why 3D AP moves.
+    """
+    ds = Dataset(data)
+    out = {}
+    for name, d in labels.items():
+        errs = []
+        for fid in frames:
+            gt = ds.labels(fid)
+            gt = gt.subset(gt.type != "DontCare")
+            path = Path(d) / f"{fid}.txt"
+            if not len(gt) or not path.is_file():
+                continue
+            lab = read_labels(path)
+            for i in range(len(lab)):
+                dist = np.hypot(gt.loc[:, 0] - lab.loc[i, 0], gt.loc[:, 2] - lab.loc[i, 2])
+                j = int(np.argmin(dist))
+                if dist[j] < max_dist:  # camera y points down
+                    errs.append((gt.loc[j, 2], gt.loc[j, 1] - lab.loc[i, 1], lab.dims[i, 0] - gt.dims[j, 0]))
+        e = np.array(errs).reshape(-1, 3)
+        out[name] = {}
+        for lo, hi in ranges:
+            m = (e[:, 0] >= lo) & (e[:, 0] < hi)
+            out[name][f"{lo}-{hi}"] = {"bottom": float(e[m, 1].mean()) if m.any() else None,
+                                       "height": float(e[m, 2].mean()) if m.any() else None, "n": int(m.sum())}
+    return out
+
+
+def label_heights_table(heights: dict) -> str:
+    ranges = list(next(iter(heights.values())))
+    lines = ["| labels | " + " | ".join(f"{r} m" for r in ranges) + " |", "|---|" + "---|" * len(ranges)]
+    for name, by in heights.items():
+        cells = ["-" if c["n"] == 0 else f"{c['bottom']:+.2f} / {c['height']:+.2f} ({c['n']})" for c in by.values()]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def ap(result: dict, name: str, metric="ap_bev_r40", iou="0.25", rng="0-80") -> float:
     return float(result["methods"][name][metric][iou][rng])
 
@@ -51,6 +96,43 @@ def findings(test: dict, quality: dict, rounds: int) -> list[tuple[str, bool, st
                 (f"{k} reaches >= 80% of supervised", rk >= 0.8 * sup,
                  f"{rk:.1f} vs {sup:.1f} ({100 * rk / sup if sup else float('nan'):.0f}%)")]
     return out
+
+
+def round_results(work: Path) -> dict:
+    """The rounds' own test evaluations (``round_XX/eval.json``) as one evaluator result
+    with a method ``R0``, ``R1``, ... per finished round, so the evaluator's table kinds
+    show them side by side."""
+    merged = None
+    for d in sorted(Path(work).glob("round_*")):
+        ev = d / "eval.json"
+        if not ev.is_file():
+            break
+        res = json.loads(ev.read_text())
+        if merged is None:
+            merged = {"protocol": res["protocol"], "methods": {}}
+        merged["methods"][f"R{int(d.name.split('_')[-1])}"] = next(iter(res["methods"].values()))
+    return merged or {"protocol": None, "methods": {}}
+
+
+def _trend_cell(v, first, is_first: bool) -> str:
+    if v is None:
+        return "-"
+    return f"{v:.1f}" if is_first or first is None else f"{v:.1f} ({v - first:+.1f})"
+
+
+def round_trend_table(rounds: dict, rng: str = "0-80") -> str:
+    """One row a round: AP_BEV and AP_3D at both IoUs over ``rng``, and the change from R0,
+    so a fall over rounds shows at a glance."""
+    head = ["AP_BEV @ 0.25", "AP_3D @ 0.25", "AP_BEV @ 0.5", "AP_3D @ 0.5"]
+    keys = [("ap_bev_r40", "0.25"), ("ap_3d_r40", "0.25"), ("ap_bev_r40", "0.5"), ("ap_3d_r40", "0.5")]
+    lines = ["| round | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+    first = None
+    for name, m in rounds["methods"].items():
+        vals = [m[k][iou][rng] for k, iou in keys]
+        first = first or vals
+        cells = [_trend_cell(v, f, vals is first) for v, f in zip(vals, first)]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def round_curve(work: Path, metric="ap_bev_r40", iou="0.25", rng="0-80") -> list[float]:
@@ -89,11 +171,13 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
     view = work / "modest" / "data"
     frames = Dataset(view).split("train")
     labels = {"MODEST-PP seeds": seeds["modest-pp"], "MODEST seeds": seeds["modest"]}
-    for r in sorted({0, k}):
+    for r in range(k + 1):  # every round's labels: their trend is why AP rises or falls
         # what selftrain hands on (or, after its last round, would hand on) to the next round
         labels[f"after R{r}"] = handed_on_labels(work / "modest", r, out / "pseudo_labels" / f"after_R{r}")
     quality = evaluate({n: str(p) for n, p in labels.items()}, data=str(data), split="train", frames=frames)
     write_json(out / "eval_labels_train.json", quality)
+    heights = label_heights(data, labels, frames)
+    write_json(out / "label_heights_train.json", heights)
 
     figs = out / "figures"
     train = ds.split("train")
@@ -111,6 +195,7 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
         bev.append(png)
 
     claims = findings(test, quality, k)
+    rounds = round_results(work / "modest")
     md = ["# modest-bench demo report", "",
           f"Dataset: `{data}` ({len(train)} train / {len(ds.split('test'))} test frames), "
           f"{k} self-training rounds. All numbers are percentages; AP is KITTI R40, single class Dynamic, "
@@ -120,7 +205,15 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
     md += ["", "## Table 1: detection on test, AP_BEV / AP_3D, IoU 0.25", "", ap_table(test, "0.25"),
            "## The same at IoU 0.5", "", ap_table(test, "0.5"),
            "## Label quality on train: precision / recall at BEV IoU 0.25", "", label_quality_table(quality, "0.25"),
+           "## Label heights on train: mean bottom / height error vs GT, m (matched boxes)", "",
+           "Positive bottom: the boxes float above the ground; negative height: too short. "
+           "Errors that grow from round to round are what pulls AP_3D down while AP_BEV rises.", "",
+           label_heights_table(heights),
            "## Max recall per class on test (BEV IoU 0.25, 0-80 m)", "", max_recall_table(test), "",
+           "## MODEST round by round on test (0-80 m; change from R0 in brackets)", "",
+           round_trend_table(rounds), "",
+           "### AP_BEV / AP_3D at IoU 0.5 by range, per round", "", ap_table(rounds, "0.5"), "",
+           "### Max recall per class, per round (BEV IoU 0.25, 0-80 m)", "", max_recall_table(rounds), "",
            "## PP score of mobile-object points vs background (paper Fig. 4)", "",
            f"Mean PP score: objects {hist['object_mean']:.2f}, background {hist['background_mean']:.2f}.", "",
            "![PP histogram](figures/pp_histogram.png)", "",

@@ -157,6 +157,31 @@ def test_bev_learns_on_gt(scene, trained, tmp_path):
     assert ap > ap0 + 40, (ap, ap0)
 
 
+def _vertical_error(pred_dir, gt_dir, frames):
+    """Mean |bottom| + |top| error (m, camera y) of predictions within 1 m of a GT centre."""
+    err = []
+    for f in frames:
+        g, p = read_labels(Path(gt_dir) / f"{f}.txt"), read_labels(Path(pred_dir) / f"{f}.txt")
+        for i in range(len(p)):
+            d = np.hypot(g.loc[:, 0] - p.loc[i, 0], g.loc[:, 2] - p.loc[i, 2])
+            if len(d) and d.min() < 1.0:
+                j = int(np.argmin(d))  # camera y points down: loc is the bottom, loc - h the top
+                err.append(abs(p.loc[i, 1] - g.loc[j, 1]) + abs((p.loc[i, 1] - p.dims[i, 0]) - (g.loc[j, 1] - g.dims[j, 0])))
+    return float(np.mean(err)), len(err)
+
+
+def test_second_stage_fits_boxes_to_their_points(scene, trained, tmp_path):
+    det, ckpt, pred = trained
+    frames = (scene / "ImageSets" / "test.txt").read_text().split()
+    gt = scene / "training" / "label_2"
+    assert torch.load(ckpt, weights_only=True)["refine"] is not None
+    get_detector("bev", refine=False, **FAST).predict(scene, "test", ckpt, tmp_path / "first")
+    e1, n1 = _vertical_error(tmp_path / "first", gt, frames)
+    e2, n2 = _vertical_error(pred, gt, frames)
+    assert n1 > 20 and n2 == n1  # the same boxes in BEV, only z and height change
+    assert e2 < 0.75 * e1, (e2, e1)
+
+
 def test_predictions_follow_the_contract(scene, trained):
     _, _, pred = trained
     frames = (scene / "ImageSets" / "test.txt").read_text().split()
@@ -185,10 +210,15 @@ def test_training_is_deterministic(scene, tmp_path):
     small = dict(FAST, epochs=1)
     labels = scene / "training" / "label_2"
     a = get_detector("bev", **small).train(scene, "train", labels, tmp_path / "a", seed=3)
-    b = get_detector("bev", **small).train(scene, "train", labels, tmp_path / "b", seed=3)
+    # device=cpu is what auto means without CUDA: the same run, the same bytes
+    dev = "cpu" if not torch.cuda.is_available() else "auto"
+    b = get_detector("bev", device=dev, **small).train(scene, "train", labels, tmp_path / "b", seed=3)
     c = get_detector("bev", **small).train(scene, "train", labels, tmp_path / "c", seed=4)
     sa, sb, sc = (torch.load(p, weights_only=True)["state_dict"] for p in (a, b, c))
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    # byte-identical files, so self-training's DONE hashes of two identical runs match
+    # (torch.save names its zip archive after the file it writes: a temporary's random name)
+    assert a.read_bytes() == b.read_bytes()
     assert not all(torch.equal(sa[k], sc[k]) for k in sa)
     det = get_detector("bev", **small)
     det.predict(scene, "test", a, tmp_path / "pa")
@@ -208,6 +238,18 @@ def test_warm_start_continues_from_checkpoint(scene, trained, tmp_path):
     other = get_detector("bev", epochs=1, widths=(8, 16, 16), progress=False)
     with pytest.raises(ConfigError, match="warm start"):
         other.train(scene, "train", scene / "training" / "label_2", tmp_path / "w2", seed=0, init_checkpoint=ckpt)
+
+
+def test_device_option():
+    auto, cpu = get_detector("bev", device="auto"), get_detector("bev", device="cpu")
+    want = "cuda" if torch.cuda.is_available() else "cpu"
+    assert auto.config()["device"] == want and cpu.config()["device"] == "cpu"
+    if want == "cpu":  # same hash for resuming: auto on a CPU machine is a CPU run
+        assert auto.config() == cpu.config()
+        with pytest.raises(ConfigError, match="'cuda' but torch sees no CUDA device"):
+            get_detector("bev", device="cuda").config()
+    with pytest.raises(ConfigError, match="'device' parameter of the bev detector must be one of"):
+        get_detector("bev", device="gpu")
 
 
 # ----------------------------------------------------------------------------- bad input
