@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from modest_bench.synth import make_config
-from modest_bench.synth.meshes import CLUTTER
+from modest_bench.synth.meshes import CLUTTER, FOLIAGE
 from modest_bench.synth.scenario import cast_frame, frame_jobs, plan
 
 
@@ -173,8 +173,8 @@ def test_objects_points_lie_in_their_boxes(fmt, lyft, nusc, tiny_lyft_raw, tiny_
                 mine = pts[source == obj]
                 if len(mine) < 10 or np.linalg.norm(mine, axis=1).mean() > 90:
                     continue
-                if fmt == "lyft" and shapes[obj] in CLUTTER:
-                    # movable clutter is no Lyft class: it has no box, and must have none
+                if shapes[obj] in FOLIAGE or (fmt == "lyft" and shapes[obj] in CLUTTER):
+                    # foliage and movable clutter are no Lyft class: no box, and must have none
                     assert max((points_in_box(b, mine.T).mean() for b in boxes), default=0.0) < 0.5
                     clutter_seen += 1
                     continue

@@ -143,3 +143,83 @@ def test_presets_have_three_same_direction_traversals():
     for name in ("tiny", "demo", "bench"):
         cfg = make_config(name)
         assert cfg.traversals >= 3, name
+
+
+def test_ring_offset_of_inverts_point():
+    """offset_of (the rounded rectangle's signed distance) gives back the lateral offset
+    that Ring.point put a point at, on straights and corners, inside and outside."""
+    ring = Ring(130.0, 90.0, 40.0)
+    rng = np.random.default_rng(5)
+    s = rng.uniform(0, ring.perimeter, 500)
+    off = rng.uniform(-30, 30, 500)
+    x, y, _ = ring.point(s, off)
+    np.testing.assert_allclose(ring.offset_of(x, y), off, atol=1e-9)
+
+
+@pytest.mark.parametrize("shape", meshes.FOLIAGE)
+def test_foliage_stays_in_its_envelope_and_changes_with_the_seed(shape):
+    l, w, h = 3.0, 2.6, 6.0
+    v, f = meshes.foliage(shape, l, w, h, seed=1)
+    z0 = 0.42 * h if shape == "crown" else 0.0
+    c = np.array([0.0, 0.0, (h + z0) / 2])
+    r = np.array([l / 2, w / 2, (h - z0) / 2])
+    # every vertex inside the envelope ellipsoid (clumps are kept off its surface)
+    assert (np.sum(((v - c) / r) ** 2, 1) <= 1.0 + 1e-9).all()
+    assert f.min() >= 0 and f.max() < len(v)
+    v2, _ = meshes.foliage(shape, l, w, h, seed=2)
+    assert len(v2) == len(v) and not np.allclose(v2, v)
+
+
+def test_sidewalk_is_a_kerb_up_and_objects_stand_on_it():
+    """The district mesh: a vertical ray onto the sidewalk hits SIDEWALK_H above the
+    terrain, onto the parking lane the cambered terrain itself; actors' z agrees."""
+    from modest_bench.synth import world as W
+    from modest_bench.synth.traffic import draw_actors
+
+    d = W.build_district(0, (0.0, 0.0), seed=0)
+    caster = RayCaster(d.vertices, d.faces)
+    rng = np.random.default_rng(0)
+    s = rng.uniform(0, d.ring.perimeter, 60)
+    for off, lifted in ((12.6, True), (-12.6, True), (9.0, False), (-2.0, False)):
+        x, y, _ = d.ring.point(s, np.full(60, off))
+        origins = np.stack([x, y, np.full(60, 50.0)], 1)
+        t, prim, _ = caster.cast(origins, np.tile([0.0, 0.0, -1.0], (60, 1)))
+        z = 50.0 - t
+        want = d.ground.height(x, y) + (W.SIDEWALK_H if lifted else 0.0)
+        free = np.abs(z - want) < 0.05   # most rays; the rest hit furniture, trees, curbs
+        assert free.mean() > 0.6, (off, free.mean())
+    a = draw_actors(d, rng, ego_s0=0.0, ego_direction=1, ego_speed=10.0)
+    x, y, z, _ = a.poses(d, 0.0)
+    np.testing.assert_allclose(z - d.ground.height(x, y), W.lift(a.offset))
+    assert {"crown", "bush", "pedestrian", "bicycle"} <= set(a.category)
+
+
+@pytest.mark.parametrize("sensor", ["pandar40p", "hdl32e", "hdl64e", "vlp32c-x2"])
+def test_real_beam_patterns_are_cast_as_given(sensor):
+    """A real sensor's uneven elevations come out of directions() exactly, ring 0 lowest."""
+    from modest_bench.synth.presets import SENSORS
+
+    e = SENSORS[sensor]["elevations"]
+    spec = LidarSpec(beams=len(e), elevation_deg=(max(e), min(e)), azimuth_res_deg=5.0, elevations=e)
+    dirs, ring = spec.directions()
+    elev = np.degrees(np.arcsin(dirs[:, 2]))
+    for r in (0, len(e) - 1):
+        np.testing.assert_allclose(elev[ring == r], min(e) if r == 0 else max(e), atol=1e-9)
+    np.testing.assert_allclose(np.unique(elev.round(6)), np.unique(np.round(e, 6)), atol=1e-6)
+
+
+def test_glass_returns_about_its_reflectivity_over_dark():
+    """Returns of a surface darker than lidar.DARK come in proportion: a glass wall
+    (reflectivity 0.035) returns ~35 % of what the same wall in paint returns."""
+    from modest_bench.synth.lidar import DARK
+
+    v, f = meshes.box([5.0, -20.0, -5.0], [5.2, 20.0, 5.0])
+    spec = LidarSpec(beams=32, elevation_deg=(10.0, -10.0), azimuth_res_deg=0.5, max_range=120.0,
+                     fade_start=100.0, range_noise=0.0, dropout=0.0)
+    n = {}
+    for r in (0.5, meshes.GLASS):
+        pts, _, _ = scan(spec, [RayCaster(v, f)], [np.full(len(f), r)], [0, 0, 0], np.eye(3),
+                         np.random.default_rng(0))
+        n[r] = len(pts)
+    assert n[0.5] > 2000
+    assert abs(n[meshes.GLASS] / n[0.5] - meshes.GLASS / DARK) < 0.05

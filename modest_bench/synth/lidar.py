@@ -17,6 +17,7 @@ from embreex import rtcore_scene
 from embreex.mesh_construction import TriangleMesh
 
 MISS = 1e30
+DARK = 0.1  # reflectivity below which a surface returns in proportion (glass ~0.03)
 
 
 @dataclass(frozen=True)
@@ -33,6 +34,11 @@ class LidarSpec:
     fade_start : metres; returns thin out linearly from here to ``max_range``
     range_noise : standard deviation of the range, metres
     dropout : probability that any return is lost
+    elevations : explicit per-beam elevations, degrees (a real sensor's uneven pattern,
+        see presets.SENSORS); when given, ``beams`` and ``elevation_deg`` must agree with it
+    weak_return : returns of dark surfaces far away are lost as on a real sensor: the
+        chance of a return is ``min(1, reflectivity * cos / weak_return * (50 / range)^2)``;
+        0 disables it
     """
 
     beams: int = 40
@@ -42,6 +48,8 @@ class LidarSpec:
     fade_start: float = 100.0
     range_noise: float = 0.02
     dropout: float = 0.03
+    elevations: tuple | None = None
+    weak_return: float = 0.0
 
     def directions(self):
         """Unit ray directions in the sensor frame and their beam (ring) index.
@@ -60,7 +68,10 @@ class LidarSpec:
 
 @lru_cache(maxsize=8)
 def _directions(spec: LidarSpec):
-    elev = np.deg2rad(np.linspace(spec.elevation_deg[0], spec.elevation_deg[1], spec.beams))
+    if spec.elevations is not None:
+        elev = np.deg2rad(np.sort(np.asarray(spec.elevations, np.float64))[::-1])
+    else:
+        elev = np.deg2rad(np.linspace(spec.elevation_deg[0], spec.elevation_deg[1], spec.beams))
     steps = int(round(360.0 / spec.azimuth_res_deg))
     az = np.arange(steps) * (2 * np.pi / steps)
     e, a = np.meshgrid(elev, az, indexing="ij")
@@ -147,6 +158,12 @@ def scan(spec: LidarSpec, casters, reflectivities, origin, rotation, rng, labels
     keep_p *= 1.0 - spec.dropout
     # grazing returns are weak and mostly lost
     keep_p *= np.clip(best_cos / 0.08, 0.0, 1.0)
+    # surfaces darker than DARK (glass, black paint) return only now and then
+    keep_p *= np.clip(best_refl / DARK, 0.0, 1.0)
+    if spec.weak_return > 0:
+        # the echo weakens with range squared: dark, oblique surfaces far away drop out
+        echo = best_refl * best_cos / spec.weak_return * (50.0 / np.maximum(best_t, 1.0)) ** 2
+        keep_p *= np.clip(echo, 0.0, 1.0)
     u = rng.random(len(best_t))
     keep = (best_t < spec.max_range) & (u < keep_p)
     r = best_t[keep] + rng.normal(0.0, spec.range_noise, int(keep.sum()))

@@ -17,7 +17,10 @@ SHAPES = ("car", "truck", "bus", "other_vehicle", "emergency_vehicle", "pedestri
           "bicycle", "motorcycle")
 # Movable clutter that changes between traversals but is no mobile-object class (wheelie
 # bins, traffic cones, road barriers): it makes seeds imperfect, as in real logs.
-CLUTTER = ("trash_bin", "traffic_cone", "barrier")
+CLUTTER = ("trash_bin", "traffic_cone", "barrier", "parked_bicycle", "construction_fence")
+# Foliage of one day (meshes.foliage): a porous crown or bush whose leaf clumps lie
+# differently on every drive (wind, growth, pruning), so its points persist only partly.
+FOLIAGE = ("crown", "bush")
 
 
 def box(lo, hi):
@@ -71,6 +74,34 @@ def ellipsoid(centre, radii, rings: int = 6, sections: int = 8):
             faces.append([a, c, d])
             faces.append([a, d, b])
     return v, np.asarray(faces, np.int32)
+
+
+def _clump_template():
+    return ellipsoid([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], 4, 4)
+
+
+def foliage(shape: str, l: float, w: float, h: float, seed: int):
+    """Porous foliage inside an ellipsoid envelope, as leaf clumps laid out from ``seed``.
+
+    ``crown``: the envelope spans heights [0.42 h, h] (a street tree's crown above its
+    trunk); ``bush``: [0, h]. Clumps of 0.2-0.45 m fill about half of the envelope's
+    volume, so rays go through gaps to clumps behind, as in real leaves.
+    """
+    rng = np.random.default_rng(seed)
+    z0 = 0.42 * h if shape == "crown" else 0.0
+    radii = np.array([l / 2, w / 2, (h - z0) / 2])
+    centre = np.array([0.0, 0.0, (h + z0) / 2])
+    n = int(np.clip(0.5 * np.prod(radii) * 4.19 / 0.12, 6, 160))
+    size = rng.uniform(0.2, 0.45, (n, 1)) * rng.uniform(0.7, 1.3, (n, 3))
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    # more clumps near the envelope's surface, where the leaves get the light
+    frac = rng.uniform(0.35, 1.0, (n, 1)) ** 0.5
+    pos = centre + u * frac * np.maximum(radii - size, 0.05)
+    v0, f0 = _clump_template()
+    v = (v0[None] * size[:, None, :] + pos[:, None, :]).reshape(-1, 3)
+    f = (f0[None] + (np.arange(n) * len(v0))[:, None, None]).reshape(-1, 3)
+    return v, f.astype(np.int32)
 
 
 def merge(parts):
@@ -154,6 +185,21 @@ def object_mesh(shape: str, l: float, w: float, h: float):
         return merge([box([-hl, -hw, 0.05], [hl - 0.03, hw - 0.03, h - 0.06]),      # body
                       box([-hl, -hw + 0.03, h - 0.06], [hl, hw, h]),               # lid
                       cylinder(-hl + 0.1, 0.0, 0.0, 0.1, 0.05, 4)])                 # wheel
+    if shape == "parked_bicycle":
+        # a bicycle without rider, leaning on its stand
+        wheel_r = min(0.34, h / 2)
+        return merge([box([-hl, -0.03, 0.0], [-hl + 2 * wheel_r, 0.03, 2 * wheel_r]),
+                      box([hl - 2 * wheel_r, -0.03, 0.0], [hl, 0.03, 2 * wheel_r]),
+                      box([-hl + wheel_r, -0.04, wheel_r], [hl - wheel_r, 0.04, wheel_r + 0.3]),
+                      box([hl - wheel_r - 0.08, -hw, h - 0.06], [hl - wheel_r, hw, h])])
+    if shape == "construction_fence":
+        # a mesh fence panel on two feet: the mesh wire returns like a sparse surface
+        return merge([box([-hl, -0.02, 0.15], [hl, 0.02, h]), box([-hl, -hw, 0.0], [-hl + 0.6, hw, 0.15]),
+                      box([hl - 0.6, -hw, 0.0], [hl, hw, 0.15])])
+    if shape in FOLIAGE:
+        # layout from the size itself: the same crown on one drive, another the next day
+        seed = int(np.frombuffer(np.array([l, w, h], np.float64).tobytes(), np.uint32).sum()) % (2 ** 31)
+        return foliage(shape, l, w, h, seed)
     if shape == "traffic_cone":
         return merge([box([-hl, -hw, 0.0], [hl, hw, 0.04]),
                       cylinder(0.0, 0.0, 0.04, 0.55 * h, 0.4 * min(l, w), 8),
@@ -162,6 +208,19 @@ def object_mesh(shape: str, l: float, w: float, h: float):
         return merge([box([-hl, -hw, 0.0], [-hl + 0.08, hw, h - 0.3]), box([hl - 0.08, -hw, 0.0], [hl, hw, h - 0.3]),
                       box([-hl, -0.04, h - 0.3], [hl, 0.04, h])])
     raise ValueError(f"unknown object shape {shape!r}")
+
+
+GLASS = 0.035  # reflectivity of window glass: most of the light goes through
+
+
+def face_reflectivity(shape: str, n_faces: int, paint: float) -> np.ndarray:
+    """Per-face reflectivity of an object mesh of ``shape``: its ``paint``, except the
+    cabin's side windows of cars and vans (the 8 side faces of the cabin box, faces 16-23
+    of :func:`object_mesh`), which are glass and return little (lidar.DARK)."""
+    r = np.full(n_faces, paint, np.float32)
+    if shape in ("car", "emergency_vehicle", "other_vehicle"):
+        r[16:24] = GLASS
+    return r
 
 
 def bounds(vertices):

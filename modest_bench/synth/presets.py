@@ -31,6 +31,35 @@ LIDAR_DEFAULTS = {
     "nuscenes": (32, (10.67, -30.67), 360.0 / 1084),
 }
 
+def _pandar40p():
+    # Hesai Pandar40P (Lyft's LIDAR_TOP): dense 1/3 deg band around the horizon
+    band = [round(5 / 3 - k / 3, 4) for k in range(24)]            # +1.67 ... -6.0
+    return tuple([15.0, 11.0, 8.0, 5.0, 3.0, 2.0] + band + [-7.0 - k for k in range(8)] + [-19.0, -25.0])
+
+
+def _hdl64e():
+    # Velodyne HDL-64E S2 (KITTI): upper block +2 to -8.33 by 1/3 deg, lower -8.83 to -24.33 by 1/2 deg
+    return tuple([round(2.0 - k / 3, 4) for k in range(32)] + [round(-8.83 - 0.5 * k, 4) for k in range(32)])
+
+
+_VLP32C = (15.0, 10.333, 7.0, 4.667, 3.333, 2.333, 1.667, 1.333, 1.0, 0.667, 0.333, 0.0, -0.333, -0.667,
+           -1.0, -1.333, -1.667, -2.0, -2.333, -2.667, -3.0, -3.333, -3.667, -4.0, -4.667, -5.333, -6.148,
+           -7.254, -8.843, -11.31, -15.639, -25.0)
+
+# The real sensors' beam patterns: elevations (deg), azimuth step (deg), mounting height
+# (m) and range. ``lyft`` and ``nuscenes`` are what each format renders by default;
+# the others exist so bench/realism.py can render the world as each real source saw it.
+SENSORS = {
+    "pandar40p": {"elevations": _pandar40p(), "azimuth_res_deg": 0.2, "mount_height": 1.83, "max_range": 120.0},
+    "hdl32e": {"elevations": tuple(round(10.67 - 41.34 * k / 31, 4) for k in range(32)),
+               "azimuth_res_deg": 360.0 / 1084, "mount_height": 1.84, "max_range": 100.0},
+    "hdl64e": {"elevations": _hdl64e(), "azimuth_res_deg": 0.1728, "mount_height": 1.73, "max_range": 120.0},
+    # Argoverse 2: two VLP-32C stacked, the lower one upside down (64 lasers, +-25 deg)
+    "vlp32c-x2": {"elevations": tuple(sorted(set(_VLP32C) | {round(-e + 0.1, 4) for e in _VLP32C}, reverse=True)),
+                  "azimuth_res_deg": 0.2, "mount_height": 1.9, "max_range": 200.0},
+}
+SENSOR_OF_FORMAT = {"lyft": "pandar40p", "nuscenes": "hdl32e"}
+
 # world placement of the two districts: (x, y) of each district's centre, and the
 # split rule the converters apply by default (Lyft: y = 1700 m; nuScenes: x = 1500 m)
 DISTRICTS = {"lyft": ((900.0, 1000.0), (900.0, 2400.0)), "nuscenes": ((1000.0, 1000.0), (2000.0, 1000.0))}
@@ -63,6 +92,10 @@ class SynthConfig:
         traffic.draw_actors)
     annotate_range : annotate objects within this distance of the LiDAR, metres
     min_annotation_points : annotate only objects hit by at least this many points
+    weak_return : LiDAR echo threshold (LidarSpec.weak_return): dark surfaces far away
+        return nothing; 0 disables it
+    real_beams : the format's real, uneven beam pattern (SENSORS) instead of evenly spaced
+        beams between the same top and bottom elevations
     """
 
     preset: str = "custom"
@@ -90,13 +123,21 @@ class SynthConfig:
     cone_fraction: float = 0.05
     annotate_range: float = 100.0
     min_annotation_points: int = 1
+    weak_return: float = 0.0
+    real_beams: bool = True
 
     def lidar(self, fmt: str) -> LidarSpec:
+        """The format's real beam pattern (SENSORS); ``beams`` or ``elevation_deg``
+        overrides give evenly spaced beams instead."""
         beams, elev, az = LIDAR_DEFAULTS[fmt]
+        pattern = None
+        if self.beams is None and self.elevation_deg is None and self.real_beams:
+            pattern = SENSORS[SENSOR_OF_FORMAT[fmt]]["elevations"]
+            beams, elev = len(pattern), (max(pattern), min(pattern))
         return LidarSpec(beams=self.beams or beams, elevation_deg=tuple(self.elevation_deg or elev),
                          azimuth_res_deg=self.azimuth_res_deg or az, max_range=self.max_range,
                          fade_start=min(100.0, 0.85 * self.max_range), range_noise=self.range_noise,
-                         dropout=self.dropout)
+                         dropout=self.dropout, elevations=pattern, weak_return=self.weak_return)
 
     def lidar_mount(self, fmt: str) -> dict:
         """LIDAR_TOP sensor -> ego: ``{"translation": [x, y, z], "rotation": [w, x, y, z]}``."""
@@ -173,6 +214,7 @@ def _validate(cfg: SynthConfig) -> None:
     check("dropout", is_num(cfg.dropout) and 0 <= cfg.dropout < 1, "a float in [0, 1)")
     check("sweep_hz", is_num(cfg.sweep_hz) and cfg.sweep_hz >= 2 and float(cfg.sweep_hz / 2).is_integer(),
           "a multiple of the 2 Hz keyframe rate (2, 4, ..., 20)")
+    check("weak_return", is_num(cfg.weak_return) and 0 <= cfg.weak_return <= 1, "a float in [0, 1]")
     check("loc_noise", is_num(cfg.loc_noise) and 0 <= cfg.loc_noise <= 1, "a float in [0, 1]")
     check("ego_speed", len(cfg.ego_speed) == 2 and 1 <= cfg.ego_speed[0] <= cfg.ego_speed[1] <= 30,
           "(min, max) m/s with 1 <= min <= max <= 30")

@@ -154,7 +154,8 @@ def sensor_to_ego(cfg: PR.SynthConfig, fmt: str) -> np.ndarray:
 
 # Per-category reflectivity (paint, clothes)
 _REFL = {"pedestrian": (0.25, 0.45), "bicycle": (0.3, 0.5), "motorcycle": (0.4, 0.7), "trash_bin": (0.2, 0.4),
-         "traffic_cone": (0.6, 0.95), "barrier": (0.6, 0.95)}
+         "traffic_cone": (0.6, 0.95), "barrier": (0.6, 0.95), "crown": (0.2, 0.4), "bush": (0.2, 0.4),
+         "parked_bicycle": (0.3, 0.5), "construction_fence": (0.5, 0.8)}
 
 
 @dataclass
@@ -272,7 +273,7 @@ def object_meshes(shapes, poses, sizes, refl):
         vw[:, 1] = y + s * v[:, 0] + c * v[:, 1]
         vw[:, 2] = z + v[:, 2]
         parts.append((vw, f))
-        rf.append(np.full(len(f), r, np.float32))
+        rf.append(meshes.face_reflectivity(shape, len(f), r))
         owner.append(np.full(len(f), k, np.int64))
     v, f = meshes.merge(parts)
     if not rf:

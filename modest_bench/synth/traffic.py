@@ -3,6 +3,11 @@
 Every traversal (one drive on one day) draws its own mobile objects, except the
 *persistent* parked cars of the district, which stand in the same slot on every day
 (the case where ephemerality, and so the PP score, cannot tell them from background).
+It also draws the clutter of the day (bins, cones, barriers, parked bicycles: no
+mobile-object class, never annotated as one) and lays out the district's foliage anew
+(``meshes.foliage``: same place, other leaf clumps). Pedestrians walk alone or in pairs,
+stand alone or in groups of 2-4 (a tenth are children), wait at the crossings;
+cyclists ride in the bike lanes and, sharing a slow lane, on the road.
 
 Objects never collide: all objects of one lane (or sidewalk band, or bike lane) move at
 that lane's common speed along the ring, spaced at least a few metres apart; the ego
@@ -37,6 +42,8 @@ def object_size(category: str, rng) -> tuple:
     if category == "emergency_vehicle":
         return float(u(4.8, 5.6)), float(u(1.9, 2.1)), float(u(1.7, 2.0))
     if category == "pedestrian":
+        if rng.random() < 0.1:  # a child
+            return float(u(0.35, 0.55)), float(u(0.4, 0.55)), float(u(1.0, 1.45))
         return float(u(0.5, 0.85)), float(u(0.55, 0.8)), float(np.clip(rng.normal(1.72, 0.08), 1.5, 1.92))
     if category == "bicycle":
         return float(u(1.6, 1.9)), float(u(0.55, 0.75)), float(u(1.6, 1.85))
@@ -50,6 +57,12 @@ def object_size(category: str, rng) -> tuple:
         return d, d, float(u(0.55, 0.8))
     if category == "barrier":
         return float(u(1.2, 2.0)), float(u(0.3, 0.5)), float(u(0.9, 1.1))
+    if category == "parked_bicycle":
+        return float(u(1.6, 1.8)), float(u(0.45, 0.6)), float(u(0.95, 1.1))
+    if category == "construction_fence":
+        return float(u(3.3, 3.5)), 0.6, float(u(1.9, 2.1))
+    if category == "group":  # the footprint of 2-4 people standing together (draw_actors)
+        return float(u(1.4, 2.2)), 0.8, 1.8
     raise ValueError(category)
 
 
@@ -78,7 +91,8 @@ class Actors:
         s = self.s0 + self.direction * self.speed * t
         x, y, h = district.ring.point(s, self.offset)
         yaw = h + np.where(self.direction < 0, np.pi, 0.0) + self.yaw_jitter
-        return x, y, district.ground.height(x, y), np.mod(yaw + np.pi, 2 * np.pi) - np.pi
+        z = district.ground.height(x, y) + W.lift(self.offset)
+        return x, y, z, np.mod(yaw + np.pi, 2 * np.pi) - np.pi
 
 
 def _fill_lane(rng, perimeter, density, min_gap, categories, keep_out=None):
@@ -103,6 +117,19 @@ def _fill_lane(rng, perimeter, density, min_gap, categories, keep_out=None):
         out.append((cat, (l, w, h), s))
         s += l / 2
     return out
+
+
+def _group(rng, length, s, offset, spread=0.35):
+    """2-4 people standing together within ``length`` metres of arc at ``s``, facing
+    each other, a little apart across the walkway."""
+    n = int(rng.integers(2, 5)) if length > 1.2 else int(rng.integers(1, 3))
+    rows = []
+    for k, u in enumerate(np.linspace(-0.5, 0.5, n) * max(length - 0.6, 0.0)):
+        l, w, h = object_size("pedestrian", rng)
+        l, w = min(l, 0.6), min(w, 0.65)
+        dy = spread * (k % 2) * np.sign(offset)
+        rows.append(("pedestrian", (l, w, h), s + u, offset + dy, 1, 0.0, float(rng.uniform(-np.pi, np.pi)), False))
+    return rows
 
 
 def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int, ego_speed: float,
@@ -144,8 +171,18 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
             own = direction == ego_direction and lane == 0
             speed = ego_speed if own else float(rng.uniform(6.0, 13.0))
             keep = (ego_s0, 12.0 + 2.5) if own else None
-            for cat, size, s in _fill_lane(rng, P, vehicle_density, 6.0, vehicle, keep):
-                rows.append((cat, size, s, offset, direction, speed, 0.0, False))
+            # the outer lane is slow half the time, and then cyclists share it (riding at
+            # its right edge, clear of the cars beside them)
+            slow = lane == 1 and rng.random() < 0.5
+            if slow:
+                speed = float(rng.uniform(4.5, 7.0))
+
+            def mixed(r, slow=slow):
+                return "bicycle" if slow and r.random() < 0.3 else vehicle(r)
+
+            for cat, size, s in _fill_lane(rng, P, vehicle_density, 6.0, mixed, keep):
+                off = -direction * (centre + 1.0) if cat == "bicycle" else offset
+                rows.append((cat, size, s, off, direction, speed, 0.0, False))
         speed = float(rng.uniform(3.5, 6.0))
         for cat, size, s in _fill_lane(rng, P, cyclist_density, 8.0, lambda r: "bicycle"):
             rows.append((cat, size, s, -direction * W.BIKE_LANE, direction, speed, 0.0, False))
@@ -157,6 +194,9 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
                 taken.add(int(s // W.PARKING_SLOT))
         empty = set()
         for k in range(district.parking_slots):
+            if district.parking_blocked(side, k * W.PARKING_SLOT, (k + 1) * W.PARKING_SLOT):
+                taken.add(k)  # a crossing or a construction zone: nobody parks, no cones
+                continue
             if k in taken or rng.random() >= parked_fraction:
                 if k not in taken:
                     empty.add(k)
@@ -172,19 +212,34 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
         for band, offset in enumerate(W.WALK_BANDS):
             direction = 1 if band == 0 else -1
             speed = float(rng.uniform(0.9, 1.6))
-            for cat, size, s in _fill_lane(rng, P, pedestrian_density, 0.8, lambda r: "pedestrian"):
+            for cat, size, s in _fill_lane(rng, P, pedestrian_density, 0.8,
+                                           lambda r: "group" if r.random() < 0.25 else "pedestrian"):
+                if cat == "group":  # two walking one behind the other
+                    for u in (-0.45, 0.45):
+                        l, w, h = object_size("pedestrian", rng)
+                        rows.append(("pedestrian", (min(l, 0.6), w, h), s + u * size[0] / 1.4, side * offset,
+                                     direction, speed, 0.0, False))
+                    continue
                 rows.append((cat, size, s, side * offset, direction, speed, 0.0, False))
         share = standing_density / max(standing_density + clutter_density, 1e-9)
 
         def standing(r):
             if r.random() < share:
-                return "pedestrian"
-            return "trash_bin" if r.random() < 0.7 else "barrier"
+                return "group" if r.random() < 0.35 else "pedestrian"
+            return str(r.choice(["trash_bin", "barrier", "parked_bicycle"], p=[0.45, 0.2, 0.35]))
 
         for cat, size, s in _fill_lane(rng, P, standing_density + clutter_density, 0.5, standing):
             off = side * float(rng.uniform(*W.STANDING))
+            if cat == "group":
+                rows += _group(rng, size[0], s, off)
+                continue
             turn = float(rng.uniform(-np.pi, np.pi)) if cat == "pedestrian" else float(rng.normal(0, 0.1))
             rows.append((cat, size, s, off, 1, 0.0, turn, False))
+        # people waiting at the crossings, at the curb
+        for c in district.crossings:
+            if rng.random() < 0.6:
+                rows += _group(rng, float(rng.uniform(0.8, 2.5)), c + float(rng.uniform(-1.5, 1.5)),
+                               side * float(rng.uniform(11.5, 11.6)), spread=0.0)
         for k in sorted(empty):
             if rng.random() >= 2 * cone_fraction:
                 continue
@@ -197,6 +252,10 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
                 size = object_size("barrier", rng)
                 rows.append(("barrier", size, (k + 0.5) * W.PARKING_SLOT, side * W.PARKING, 1, 0.0,
                              float(rng.normal(0, 0.05)), False))
+    # the foliage of the day: every crown and loose bush in its place, other clumps
+    for shape, l, w, h, s, off in district.foliage:
+        j = 1.0 + rng.normal(0.0, 0.02, 3)
+        rows.append((shape, (l * j[0], w * j[1], h * j[2]), s, off, 1, 0.0, float(rng.uniform(-np.pi, np.pi)), False))
     return Actors(category=[r[0] for r in rows], size=np.array([r[1] for r in rows], np.float64).reshape(-1, 3),
                   s0=np.array([r[2] for r in rows], np.float64), offset=np.array([r[3] for r in rows], np.float64),
                   direction=np.array([r[4] for r in rows], np.float64),
