@@ -53,6 +53,23 @@ def findings(test: dict, quality: dict, rounds: int) -> list[tuple[str, bool, st
     return out
 
 
+# paper Table 4 (Lyft, seeds at BEV IoU 0.25) and the class floors bench/realism.py holds the world to
+SEED_TARGETS = {"MODEST-PP seeds": (27.8, 38.6), "MODEST seeds": (62.7, 35.7)}
+
+
+def seed_targets(quality: dict) -> list[str]:
+    """One line a seed set: precision / recall here vs the paper, pedestrian / cyclist recall."""
+    out = []
+    for name, (p, r) in SEED_TARGETS.items():
+        m = quality["methods"][name]
+        lq, rec = m["label_quality_bev"]["0.25"]["0-80"], m["max_recall_bev"]["0.25"]
+        ped, cyc = rec["Pedestrian"]["0-80"], rec["Cyclist"]["0-80"]
+        ok = abs(lq["precision"] - p) <= 10 and abs(lq["recall"] - r) <= 10 and ped >= 5 and cyc >= 20
+        out.append(f"- {name}: {lq['precision']:.1f} / {lq['recall']:.1f} (paper, Lyft: {p} / {r}); pedestrians "
+                   f"{ped:.1f}, cyclists {cyc:.1f} — world target {'met' if ok else 'NOT met'}")
+    return out
+
+
 def round_curve(work: Path, metric="ap_bev_r40", iou="0.25", rng="0-80") -> list[float]:
     ys = []
     for d in sorted(Path(work).glob("round_*")):
@@ -125,6 +142,8 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
     md += ["", "## Table 1: detection on test, AP_BEV / AP_3D, IoU 0.25", "", ap_table(test, "0.25"),
            "## The same at IoU 0.5", "", ap_table(test, "0.5"),
            "## Label quality on train: precision / recall at BEV IoU 0.25", "", label_quality_table(quality, "0.25"),
+           "Seeds against the paper (targets of the world: within 10 points, pedestrians >= 5, cyclists >= 20; "
+           "`bench/realism.py`):", "", *seed_targets(quality), "",
            "## Max recall per class on test (BEV IoU 0.25, 0-80 m)", "", max_recall_table(test), "",
            "## PP score of mobile-object points vs background (paper Fig. 4)", "",
            f"Mean PP score: objects {hist['object_mean']:.2f}, background {hist['background_mean']:.2f}.", "",

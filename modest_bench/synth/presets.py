@@ -116,11 +116,12 @@ class SynthConfig:
     loc_noise: float = 0.03
     vehicle_density: float = 1.2
     parked_fraction: float = 0.45
-    pedestrian_density: float = 1.5
-    standing_density: float = 0.6
-    cyclist_density: float = 0.4
-    clutter_density: float = 0.8
-    cone_fraction: float = 0.05
+    # people are a few percent of a Lyft log's objects (pedestrians 4 %, cyclists 3 %)
+    pedestrian_density: float = 0.12
+    standing_density: float = 0.1
+    cyclist_density: float = 0.2
+    clutter_density: float = 1.0
+    cone_fraction: float = 0.2
     annotate_range: float = 100.0
     min_annotation_points: int = 1
     weak_return: float = 0.0
@@ -162,9 +163,10 @@ PRESETS = {
     "tiny": SynthConfig(preset="tiny", duration_s=8.0, traversals=3, reverse_traversals=1, routes=1,
                         azimuth_res_deg=0.6, sweep_hz=4.0),
     # the main job: 840 Lyft keyframes (3 + 3 drives of 14 s per district, so frames of
-    # both directions have >= 2 other traversals) in well under a minute on 2 cores
+    # both directions have >= 2 other traversals) at the real sensor's 0.2 deg (coarser,
+    # far objects get fewer points than on real streets), a few minutes on 2 cores
     "demo": SynthConfig(preset="demo", duration_s=14.0, traversals=3, reverse_traversals=3, routes=1,
-                        azimuth_res_deg=0.4, sweep_hz=6.0),
+                        sweep_hz=6.0),
     # quality benchmark: thousands of keyframes, real sensor resolution
     "bench": SynthConfig(preset="bench", duration_s=25.0, traversals=4, reverse_traversals=3, routes=2,
                          sweep_hz=10.0),

@@ -133,9 +133,9 @@ def _group(rng, length, s, offset, spread=0.35):
 
 
 def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int, ego_speed: float,
-                vehicle_density: float = 1.2, parked_fraction: float = 0.45, pedestrian_density: float = 1.5,
-                standing_density: float = 0.6, cyclist_density: float = 0.4, clutter_density: float = 0.8,
-                cone_fraction: float = 0.05) -> Actors:
+                vehicle_density: float = 1.2, parked_fraction: float = 0.45, pedestrian_density: float = 0.12,
+                standing_density: float = 0.1, cyclist_density: float = 0.2, clutter_density: float = 1.0,
+                cone_fraction: float = 0.2) -> Actors:
     """Draw the mobile objects of one traversal.
 
     Parameters
@@ -150,7 +150,7 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
     standing_density : standing pedestrians per 100 m of each side (near walls, bushes)
     cyclist_density : cyclists per 100 m of each bike lane
     clutter_density : bins and barriers per 100 m of each side, among the standing people
-    cone_fraction : share of the empty parking slots holding cones or a barrier
+    cone_fraction : share of the empty parking slots holding cones, a barrier or a fence panel
 
     Clutter (meshes.CLUTTER) changes between traversals like the mobile objects, but it is
     no mobile-object class: each format's writer annotates it only if its taxonomy has
@@ -173,12 +173,12 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
             keep = (ego_s0, 12.0 + 2.5) if own else None
             # the outer lane is slow half the time, and then cyclists share it (riding at
             # its right edge, clear of the cars beside them)
-            slow = lane == 1 and rng.random() < 0.5
+            slow = lane == 1 and rng.random() < 0.6
             if slow:
                 speed = float(rng.uniform(4.5, 7.0))
 
             def mixed(r, slow=slow):
-                return "bicycle" if slow and r.random() < 0.3 else vehicle(r)
+                return "bicycle" if slow and r.random() < 0.45 else vehicle(r)
 
             for cat, size, s in _fill_lane(rng, P, vehicle_density, 6.0, mixed, keep):
                 off = -direction * (centre + 1.0) if cat == "bicycle" else offset
@@ -237,21 +237,26 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
             rows.append((cat, size, s, off, 1, 0.0, turn, False))
         # people waiting at the crossings, at the curb
         for c in district.crossings:
-            if rng.random() < 0.6:
+            if rng.random() < 0.35:
                 rows += _group(rng, float(rng.uniform(0.8, 2.5)), c + float(rng.uniform(-1.5, 1.5)),
                                side * float(rng.uniform(11.5, 11.6)), spread=0.0)
         for k in sorted(empty):
             if rng.random() >= 2 * cone_fraction:
                 continue
-            if rng.random() < 0.5:  # a row of cones along the slot
+            u0 = rng.random()
+            if u0 < 0.4:  # a row of cones along the slot
                 for u in np.linspace(-2.2, 2.2, int(rng.integers(2, 5))):
                     size = object_size("traffic_cone", rng)
                     rows.append(("traffic_cone", size, (k + 0.5) * W.PARKING_SLOT + u,
                                  side * (W.PARKING + float(rng.uniform(-0.6, 0.6))), 1, 0.0, 0.0, False))
-            else:
+            elif u0 < 0.7:
                 size = object_size("barrier", rng)
                 rows.append(("barrier", size, (k + 0.5) * W.PARKING_SLOT, side * W.PARKING, 1, 0.0,
                              float(rng.normal(0, 0.05)), False))
+            else:  # roadworks of the day: a fence panel fencing off the slot
+                size = object_size("construction_fence", rng)
+                rows.append(("construction_fence", size, (k + 0.5) * W.PARKING_SLOT, side * (W.PARKING + 0.3), 1,
+                             0.0, float(rng.normal(0, 0.05)), False))
     # the foliage of the day: every crown and loose bush in its place, other clumps
     for shape, l, w, h, s, off in district.foliage:
         j = 1.0 + rng.normal(0.0, 0.02, 3)

@@ -311,6 +311,12 @@ def build_district(index: int, origin, seed: int, *, half_size=(130.0, 90.0), co
                         foliage.append(("bush", 2 * r * 1.3, 2 * r, hz + 0.3, s + u, off))
                     else:
                         put(meshes.ellipsoid([0, 0, hz / 2], [r * 1.2, r, hz / 2 + 0.05], 4, 8), s + u, off, "bush")
+            if kind in ("gap", "fence", "hedge") and rng.random() < 0.6:
+                # a yard tree behind: a crown down to the ground, a few metres tall
+                for u in np.arange(float(rng.uniform(1, 6)), length, float(rng.uniform(6, 14))):
+                    a = float(rng.uniform(2.0, 5.0))
+                    foliage.append(("bush", a * float(rng.uniform(0.8, 1.2)), a, float(rng.uniform(3.0, 8.0)), s + u,
+                                    side * (SIDEWALK_OUT + 0.4 + a / 2 + float(rng.uniform(0, 2)))))
             s += length + float(rng.uniform(1, 6))
         # street trees: a trunk (static) and a crown (foliage, redrawn every drive); the
         # crown's bottom stays above 2.3 m, so pedestrians and parked cars pass under it
