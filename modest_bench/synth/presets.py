@@ -121,7 +121,7 @@ class SynthConfig:
     standing_density: float = 0.1
     cyclist_density: float = 0.2
     clutter_density: float = 1.0
-    cone_fraction: float = 0.2
+    cone_fraction: float = 0.25
     annotate_range: float = 100.0
     min_annotation_points: int = 1
     weak_return: float = 0.0

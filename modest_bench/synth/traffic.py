@@ -135,7 +135,7 @@ def _group(rng, length, s, offset, spread=0.35):
 def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int, ego_speed: float,
                 vehicle_density: float = 1.2, parked_fraction: float = 0.45, pedestrian_density: float = 0.12,
                 standing_density: float = 0.1, cyclist_density: float = 0.2, clutter_density: float = 1.0,
-                cone_fraction: float = 0.2) -> Actors:
+                cone_fraction: float = 0.25) -> Actors:
     """Draw the mobile objects of one traversal.
 
     Parameters
@@ -150,7 +150,8 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
     standing_density : standing pedestrians per 100 m of each side (near walls, bushes)
     cyclist_density : cyclists per 100 m of each bike lane
     clutter_density : bins and barriers per 100 m of each side, among the standing people
-    cone_fraction : share of the empty parking slots holding cones, a barrier or a fence panel
+    cone_fraction : half the share of the empty parking slots holding cones, a barrier, a fence
+        panel or bins put out for collection
 
     Clutter (meshes.CLUTTER) changes between traversals like the mobile objects, but it is
     no mobile-object class: each format's writer annotates it only if its taxonomy has
@@ -253,10 +254,15 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
                 size = object_size("barrier", rng)
                 rows.append(("barrier", size, (k + 0.5) * W.PARKING_SLOT, side * W.PARKING, 1, 0.0,
                              float(rng.normal(0, 0.05)), False))
-            else:  # roadworks of the day: a fence panel fencing off the slot
+            elif u0 < 0.85:  # roadworks of the day: a fence panel fencing off the slot
                 size = object_size("construction_fence", rng)
                 rows.append(("construction_fence", size, (k + 0.5) * W.PARKING_SLOT, side * (W.PARKING + 0.3), 1,
                              0.0, float(rng.normal(0, 0.05)), False))
+            else:  # collection day: wheelie bins out at the curb
+                for u in np.linspace(-1.5, 1.5, int(rng.integers(2, 4))):
+                    size = object_size("trash_bin", rng)
+                    rows.append(("trash_bin", size, (k + 0.5) * W.PARKING_SLOT + u, side * (W.PARKING + 0.7), 1, 0.0,
+                                 float(rng.normal(0, 0.1)), False))
     # the foliage of the day: every crown and loose bush in its place, other clumps
     for shape, l, w, h, s, off in district.foliage:
         j = 1.0 + rng.normal(0.0, 0.02, 3)
