@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from modest_bench.synth import make_config
-from modest_bench.synth.meshes import CLUTTER, FOLIAGE
+from modest_bench.synth.pipeline import SPECS
 from modest_bench.synth.scenario import cast_frame, frame_jobs, plan
 
 
@@ -98,7 +98,8 @@ def test_tables_and_files_are_complete(fmt, db, tiny_lyft_raw, tiny_nuscenes_raw
     pts = np.fromfile(raw / sd["filename"], np.float32).reshape(-1, 5)
     r = np.hypot(pts[:, 0], pts[:, 1])
     ground = np.median(pts[(r > 4) & (r < 8), 2])
-    assert -1.95 < ground < -1.7, ground
+    # (the road's 2 % crown, the car's roll on it and the 14 cm sidewalk lift it a few cm)
+    assert -1.95 < ground < -1.65, ground
     assert np.all((pts[:, 3] >= 0) & (pts[:, 3] <= 255))
     assert np.all(pts[:, 4] == 1) if fmt == "lyft" else set(np.unique(pts[:, 4])) <= set(range(32))
 
@@ -173,8 +174,8 @@ def test_objects_points_lie_in_their_boxes(fmt, lyft, nusc, tiny_lyft_raw, tiny_
                 mine = pts[source == obj]
                 if len(mine) < 10 or np.linalg.norm(mine, axis=1).mean() > 90:
                     continue
-                if shapes[obj] in FOLIAGE or (fmt == "lyft" and shapes[obj] in CLUTTER):
-                    # foliage and movable clutter are no Lyft class: no box, and must have none
+                if shapes[obj] not in SPECS[fmt].category_of:
+                    # foliage and the clutter this taxonomy has no class for: no box, and must have none
                     assert max((points_in_box(b, mine.T).mean() for b in boxes), default=0.0) < 0.5
                     clutter_seen += 1
                     continue
@@ -183,7 +184,7 @@ def test_objects_points_lie_in_their_boxes(fmt, lyft, nusc, tiny_lyft_raw, tiny_
                 inside += best >= 0.95
     assert seen > 50
     assert inside >= 0.97 * seen, (inside, seen)
-    assert fmt == "nuscenes" or clutter_seen > 0
+    assert clutter_seen > 0
 
 
 def _scene_tracks(db):

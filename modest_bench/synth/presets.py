@@ -163,8 +163,8 @@ PRESETS = {
     "tiny": SynthConfig(preset="tiny", duration_s=8.0, traversals=3, reverse_traversals=1, routes=1,
                         azimuth_res_deg=0.6, sweep_hz=4.0),
     # the main job: 840 Lyft keyframes (3 + 3 drives of 14 s per district, so frames of
-    # both directions have >= 2 other traversals) at the real sensor's 0.2 deg (coarser,
-    # far objects get fewer points than on real streets), a few minutes on 2 cores
+    # both directions have >= 2 other traversals) at the real sensor's 0.2 deg azimuth
+    # step (at 0.4 deg far objects got half the points they get on real streets)
     "demo": SynthConfig(preset="demo", duration_s=14.0, traversals=3, reverse_traversals=3, routes=1,
                         sweep_hz=6.0),
     # quality benchmark: thousands of keyframes, real sensor resolution
