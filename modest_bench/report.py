@@ -63,10 +63,15 @@ def seed_targets(quality: dict) -> list[str]:
     for name, (p, r) in SEED_TARGETS.items():
         m = quality["methods"][name]
         lq, rec = m["label_quality_bev"]["0.25"]["0-80"], m["max_recall_bev"]["0.25"]
-        ped, cyc = rec["Pedestrian"]["0-80"], rec["Cyclist"]["0-80"]
-        ok = abs(lq["precision"] - p) <= 10 and abs(lq["recall"] - r) <= 10 and ped >= 5 and cyc >= 20
-        out.append(f"- {name}: {lq['precision']:.1f} / {lq['recall']:.1f} (paper, Lyft: {p} / {r}); pedestrians "
-                   f"{ped:.1f}, cyclists {cyc:.1f} — world target {'met' if ok else 'NOT met'}")
+        ped, cyc = rec["Pedestrian"]["0-80"], rec["Cyclist"]["0-80"]  # None: no GT of the class
+
+        def num(v):
+            return "–" if v is None else f"{v:.1f}"
+
+        ok = (None not in (lq["precision"], lq["recall"], ped, cyc) and abs(lq["precision"] - p) <= 10
+              and abs(lq["recall"] - r) <= 10 and ped >= 5 and cyc >= 20)
+        out.append(f"- {name}: {num(lq['precision'])} / {num(lq['recall'])} (paper, Lyft: {p} / {r}); pedestrians "
+                   f"{num(ped)}, cyclists {num(cyc)} — world target {'met' if ok else 'NOT met'}")
     return out
 
 
