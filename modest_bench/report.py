@@ -98,6 +98,28 @@ def findings(test: dict, quality: dict, rounds: int) -> list[tuple[str, bool, st
     return out
 
 
+# paper Table 4 (Lyft, seeds at BEV IoU 0.25) and the class floors bench/realism.py holds the world to
+SEED_TARGETS = {"MODEST-PP seeds": (27.8, 38.6), "MODEST seeds": (62.7, 35.7)}
+
+
+def seed_targets(quality: dict) -> list[str]:
+    """One line a seed set: precision / recall here vs the paper, pedestrian / cyclist recall."""
+    out = []
+    for name, (p, r) in SEED_TARGETS.items():
+        m = quality["methods"][name]
+        lq, rec = m["label_quality_bev"]["0.25"]["0-80"], m["max_recall_bev"]["0.25"]
+        ped, cyc = rec["Pedestrian"]["0-80"], rec["Cyclist"]["0-80"]  # None: no GT of the class
+
+        def num(v):
+            return "–" if v is None else f"{v:.1f}"
+
+        ok = (None not in (lq["precision"], lq["recall"], ped, cyc) and abs(lq["precision"] - p) <= 10
+              and abs(lq["recall"] - r) <= 10 and ped >= 5 and cyc >= 20)
+        out.append(f"- {name}: {num(lq['precision'])} / {num(lq['recall'])} (paper, Lyft: {p} / {r}); pedestrians "
+                   f"{num(ped)}, cyclists {num(cyc)} — world target {'met' if ok else 'NOT met'}")
+    return out
+
+
 def round_results(work: Path) -> dict:
     """The rounds' own test evaluations (``round_XX/eval.json``) as one evaluator result
     with a method ``R0``, ``R1``, ... per finished round, so the evaluator's table kinds
@@ -209,6 +231,8 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
            "Positive bottom: the boxes float above the ground; negative height: too short. "
            "Errors that grow from round to round are what pulls AP_3D down while AP_BEV rises.", "",
            label_heights_table(heights),
+           "Seeds against the paper (targets of the world: within 10 points, pedestrians >= 5, cyclists >= 20; "
+           "`bench/realism.py`):", "", *seed_targets(quality), "",
            "## Max recall per class on test (BEV IoU 0.25, 0-80 m)", "", max_recall_table(test), "",
            "## MODEST round by round on test (0-80 m; change from R0 in brackets)", "",
            round_trend_table(rounds), "",
