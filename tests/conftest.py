@@ -12,7 +12,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-REALDATA = ROOT.parent / "shared" / "realdata"
+# MODEST_BENCH_SHARED: a shared/ folder elsewhere (a git worktree has none beside it)
+SHARED = Path(os.environ.get("MODEST_BENCH_SHARED", ROOT.parent / "shared"))
+REALDATA = SHARED / "realdata"
+AUTHORS_SNAPSHOT = SHARED / "thirdparty" / "modest-1c088fd.tar.gz"
 
 # numba caches compiled kernels next to the sources; keep test runs from fighting over them
 os.environ.setdefault("NUMBA_CACHE_DIR", str(ROOT / ".numba_cache"))
@@ -23,6 +26,25 @@ def realdata() -> Path:
     if not REALDATA.is_dir():
         pytest.skip("../shared/realdata is absent")
     return REALDATA
+
+
+@pytest.fixture(scope="session")
+def authors_repo(tmp_path_factory) -> Path:
+    """The MODEST authors' repository snapshot, unpacked once a session (1.4 MB); its code
+    runs beside ours in tests and is never copied into the project."""
+    import tarfile
+
+    if not AUTHORS_SNAPSHOT.is_file():
+        pytest.skip(f"{AUTHORS_SNAPSHOT} is absent")
+    out = tmp_path_factory.mktemp("authors")
+    with tarfile.open(AUTHORS_SNAPSHOT) as tar:
+        try:
+            tar.extractall(out, filter="data")
+        except TypeError:  # Python < 3.10.12 has no extraction filters
+            tar.extractall(out)
+    roots = [p.parent for p in out.rglob("data_preprocessing")]
+    assert roots, "the snapshot has no data_preprocessing/"
+    return roots[0]
 
 
 @pytest.fixture(scope="session")

@@ -15,7 +15,6 @@ import os
 import pickle
 import subprocess
 import sys
-import tarfile
 from pathlib import Path
 
 import numpy as np
@@ -24,21 +23,9 @@ from pyquaternion import Quaternion
 
 from modest_bench.dataset import Dataset
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("MODEST_BENCH_SHARED", ROOT.parent / "shared"))
-SNAPSHOT = SHARED / "thirdparty" / "modest-1c088fd.tar.gz"
-
-
 @pytest.fixture(scope="module")
-def authors(tmp_path_factory) -> Path:
-    if not SNAPSHOT.is_file():
-        pytest.skip("../shared/thirdparty/modest-1c088fd.tar.gz is absent")
-    out = tmp_path_factory.mktemp("authors")
-    with tarfile.open(SNAPSHOT) as tar:
-        tar.extractall(out, filter="data")  # 1.4 MB, 262 files
-    roots = [p.parent for p in out.rglob("data_preprocessing")]
-    assert roots, "the snapshot has no data_preprocessing/"
-    return roots[0]
+def authors(authors_repo) -> Path:
+    return authors_repo
 
 
 # ----------------------------------------------------------------------------- traversals

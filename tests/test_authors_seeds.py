@@ -12,7 +12,6 @@ from __future__ import annotations
 import ast
 import os
 import shutil
-import tarfile
 import types
 from pathlib import Path
 
@@ -26,25 +25,10 @@ from modest_bench.reference.aggregate import ego_mask
 from modest_bench.reference.pp_score import EGO_BOX_NUSCENES, compute_pp_scores, load_pp_score
 from modest_bench.reference.seeds import SeedParams, cluster_range_mask, ground_and_clustered, seeds_for_frame
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("MODEST_BENCH_SHARED", ROOT.parent / "shared"))
-TARBALL = SHARED / "thirdparty" / "modest-1c088fd.tar.gz"
-
-
 @pytest.fixture(scope="module")
-def authors(tmp_path_factory) -> Path:
-    """The snapshot's generate_cluster_mask/ folder, unpacked."""
-    if not TARBALL.is_file():
-        pytest.skip(f"{TARBALL} is absent")
-    dest = tmp_path_factory.mktemp("modest_authors")
-    with tarfile.open(TARBALL) as tf:
-        members = [m for m in tf.getmembers() if m.isfile()
-                   and m.name.lstrip("./").startswith("generate_cluster_mask/")]
-        try:
-            tf.extractall(dest, members=members, filter="data")
-        except TypeError:  # Python < 3.10.12 has no extraction filters
-            tf.extractall(dest, members=members)
-    return dest / "generate_cluster_mask"
+def authors(authors_repo) -> Path:
+    """The snapshot's generate_cluster_mask/ folder."""
+    return authors_repo / "generate_cluster_mask"
 
 
 def load(path: Path, names, **namespace) -> types.SimpleNamespace:
