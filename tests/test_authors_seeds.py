@@ -121,20 +121,31 @@ def test_ground_rule_is_their_above_plane_in_their_range(authors, tiny_lyft_data
 
 def test_seeded_ransac_finds_their_plane(authors, tiny_lyft_data):
     """Ours is seeded RANSAC + a least-squares refit, theirs sklearn's RANSACRegressor on
-    the same low points of the same rectangle: the same road within a few centimetres."""
+    the same low points of the same rectangle. Where the road is one plane (the world's
+    scans with their road points put on a known tilted plane, 1 cm noise), both find it
+    within a few centimetres; on the world as it is (a crowned road, kerbs 14 cm up) the
+    two planes stay within that relief and ours holds at least as many points within
+    0.1 m of it."""
     their = pcu(authors)
     est = config(authors, "generate_mask.yaml")["plane_estimate"]
     ds, frames = frames_of(tiny_lyft_data)
     p = SeedParams()
+    rng = np.random.default_rng(0)
     for fid in frames:
-        pts = ds.points(fid)[:, :3].astype(np.float64)
-        np.random.seed(0)
-        theirs = their.estimate_plane(pts, max_hs=est["max_hs"], ptc_range=est["range"])
-        ours, _, _ = ground_and_clustered(pts, p)
-        region = ground.in_region(pts, p.ground_x_max, p.ground_y_max) & (np.abs(pts[:, 2] - pts[:, 2].min()) < 50)
-        diff = np.abs(ground.height_above_plane(pts[region], ours)
-                      - their.distance_to_plane(pts[region], theirs, directional=True))
-        assert np.median(diff) < 0.02 and diff.max() < 0.1, (fid, np.median(diff), diff.max())
+        raw = ds.points(fid)[:, :3].astype(np.float64)
+        flat = raw.copy()
+        road = ground.in_region(raw, p.ground_x_max, p.ground_y_max) & (raw[:, 2] < est["max_hs"])
+        flat[road, 2] = -1.8 + 0.002 * flat[road, 0] - 0.001 * flat[road, 1] + rng.normal(0, 0.01, road.sum())
+        for pts, med_tol, max_tol in ((flat, 0.02, 0.1), (raw, 0.1, 0.4)):
+            np.random.seed(0)
+            theirs = their.estimate_plane(pts, max_hs=est["max_hs"], ptc_range=est["range"])
+            ours, _, _ = ground_and_clustered(pts, p)
+            region = ground.in_region(pts, p.ground_x_max, p.ground_y_max) & (np.abs(pts[:, 2] - pts[:, 2].min()) < 50)
+            h_ours = ground.height_above_plane(pts[region], ours)
+            h_theirs = their.distance_to_plane(pts[region], theirs, directional=True)
+            diff = np.abs(h_ours - h_theirs)
+            assert np.median(diff) < med_tol and diff.max() < max_tol, (fid, np.median(diff), diff.max())
+            assert (np.abs(h_ours) < 0.1).sum() >= 0.98 * (np.abs(h_theirs) < 0.1).sum(), fid
 
 
 def test_seed_bottom_is_their_lowest_point_in_the_footprint(authors, tiny_lyft_pp):

@@ -147,6 +147,20 @@ def test_markdown_and_latex_helpers(world):
     assert "(R11)" in tex and tex.count("\\begin{tabular}") == 1
 
 
+def test_class_recall_table_is_the_result_by_class_and_range(world):
+    """The supplementary's per-class, per-range recall: every cell is the result's number."""
+    res = evaluate({"a": world["root"] / "det_a"}, gt_dir=world["root"] / "gt")
+    md = markdown_table(res, iou=0.5, kinds=("class_recall",))
+    rows = {line.split(" | ")[0].lstrip("| "): line.strip("| ").split(" | ")[1:]
+            for line in md.splitlines() if line.startswith("| a ")}
+    ranges = [f"{lo:g}-{hi:g}" for lo, hi in res["protocol"]["ranges"]]
+    rec = res["methods"]["a"]["max_recall_bev"]["0.5"]
+    assert sorted(rows) == sorted(f"a {c}" for c in res["protocol"]["classes"])
+    for c in res["protocol"]["classes"]:
+        want = ["-" if rec[c][r] is None else f"{rec[c][r]:.1f}" for r in ranges]
+        assert rows[f"a {c}"] == want
+
+
 @pytest.mark.parametrize("case", ["both_gt_sources", "no_gt_source", "names_mismatch", "dup_names",
                                   "missing_frame", "bad_iou", "split_with_gt"])
 def test_cli_bad_usage_exit_2_nothing_written(world, tmp_path, capsys, case):

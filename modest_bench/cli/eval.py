@@ -74,7 +74,7 @@ def eval_cmd(ctx, preds, data, split, gt_dir, frames, gt_labels, json_out, names
     c = result["counts"]
     click.echo(f"{c['frames']} frames, {c['gt']} GT boxes, {c['pred']} predictions "
                f"(protocol {proto.name}, {proto.range_mode} ranges)\n")
-    kinds = ("ap", "label_quality", "max_recall")
+    kinds = ("ap", "label_quality", "max_recall", "class_recall")
     click.echo(markdown_table(result, interp="r40", kinds=kinds))
     if latex:
         click.echo(latex_table(result, interp="r40", kinds=kinds))

@@ -2,7 +2,9 @@
 
 Each table kind declares which result fields fill a cell, so Markdown and LaTeX share
 one layout: ``ap`` cells are ``AP_BEV / AP_3D``, ``label_quality`` cells
-``precision / recall`` (BEV), ``max_recall`` cells one class's max recall (BEV).
+``precision / recall`` (BEV), ``max_recall`` cells one class's max recall (BEV), and
+``class_recall`` one row a method and class, one column a range (the supplementary's
+per-class, per-range recall tables).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ SUMMARY_FIELDS = {
     "ap": ("AP_BEV / AP_3D @ IoU = {iou} ({interp})", ("ap_bev_{interp}", "ap_3d_{interp}")),
     "label_quality": ("Precision / Recall @ BEV IoU = {iou}", ("precision", "recall")),
     "max_recall": ("Max recall @ BEV IoU = {iou}, 0-80 m by class", ()),
+    "class_recall": ("Max recall @ BEV IoU = {iou} by GT class and range", ()),
 }
 
 
@@ -43,6 +46,11 @@ def table_rows(result: dict, kind: str, iou: str, interp: str = "r40"):
             rec = m["max_recall_bev"][iou]
             rows.append([name] + [_fmt(rec[c][widest]) for c in classes])
         return title, ["Method"] + classes, rows
+    if kind == "class_recall":
+        for name, m in result["methods"].items():
+            rec = m["max_recall_bev"][iou]
+            rows.extend([f"{name} {c}"] + [_fmt(rec[c][r]) for r in ranges] for c in proto["classes"])
+        return title, ["Method, class"] + ranges, rows
     raise ValueError(f"unknown table kind {kind!r}")
 
 
@@ -66,7 +74,7 @@ def markdown_table(result: dict, iou=None, interp: str | None = "r40",
         One IoU threshold; default every threshold of the protocol.
     interp : {"r40", "r11"} or None
         None: every interpolation of the protocol.
-    kinds : iterable of {"ap", "label_quality", "max_recall"}
+    kinds : iterable of {"ap", "label_quality", "max_recall", "class_recall"}
     """
     ious, interps = _select(result, iou, interp)
     out = []
