@@ -15,13 +15,13 @@ self-training round costs per frame (the second stage's fit and refinement inclu
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from modest_bench.cli.train import parse_detector_options
 from modest_bench.dataset import Dataset
 from modest_bench.detectors.base import get_detector
 from modest_bench.io_utils import write_text
@@ -37,14 +37,6 @@ def _subset(data: Path, frames: int, tmp: Path) -> Path:
     for split in ("train", "test"):
         write_text(out / "ImageSets" / f"{split}.txt", "".join(f + "\n" for f in ds.split(split)[:frames]))
     return out
-
-
-def _option(text: str):
-    key, _, value = text.partition("=")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
 
 
 def measure(data: Path, threads: int, epochs: int, tmp: Path, options: dict | None = None) -> dict:
@@ -68,9 +60,9 @@ def main(argv=None) -> int:
     ap.add_argument("--epochs", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=2, help="Runs of each setting; the fastest counts.")
-    ap.add_argument("-o", "--option", action="append", default=[], type=_option, metavar="KEY=VALUE")
+    ap.add_argument("-o", "--option", action="append", default=[], metavar="KEY=VALUE")
     a = ap.parse_args(argv)
-    options = dict(a.option)
+    options = parse_detector_options(a.option)
     tmp = Path(tempfile.mkdtemp(prefix="bev_speed_"))
     try:
         data = _subset(a.data, a.frames, tmp)

@@ -15,30 +15,22 @@ listed at the end (exit code 1), so the bench says whether the upper bound is on
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from modest_bench.cli.train import parse_detector_options
 from modest_bench.detectors.base import get_detector
 from modest_bench.evaluation import evaluate
 from modest_bench.report import ap_table, max_recall_table
 
 
-def _option(text: str):
-    key, _, value = text.partition("=")
-    try:
-        return key, json.loads(value)
-    except json.JSONDecodeError:
-        return key, value
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--demo", required=True, type=Path, help="A demo folder (modest-bench demo --out).")
-    ap.add_argument("-o", "--option", action="append", default=[], type=_option, metavar="KEY=VALUE")
+    ap.add_argument("-o", "--option", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", type=Path, default=None, help="Keep the model and predictions here.")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
@@ -48,7 +40,7 @@ def main(argv=None) -> int:
         return 2
     out = a.out or Path(tempfile.mkdtemp(prefix="bev_supervised_"))
     try:
-        det = get_detector("bev", progress=False, **dict(a.option))
+        det = get_detector("bev", progress=False, **parse_detector_options(a.option))
         t = time.perf_counter()
         ckpt = det.train(data, "train", a.demo / "seeds" / "gt", out / "model", seed=a.seed)
         train_s = time.perf_counter() - t
@@ -65,7 +57,7 @@ def main(argv=None) -> int:
     finally:
         if a.out is None:
             shutil.rmtree(out, ignore_errors=True)
-    print(f"bev, options {dict(a.option) or 'default'}: train {train_s:.0f} s, predict {pred_s:.0f} s")
+    print(f"bev, options {parse_detector_options(a.option) or 'default'}: train {train_s:.0f} s, predict {pred_s:.0f} s")
     for iou in ("0.25", "0.5"):
         print(f"\nAP_BEV / AP_3D (R40) at IoU {iou}\n")
         print(ap_table(res, iou))
