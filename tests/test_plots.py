@@ -35,7 +35,10 @@ def test_pp_object_background_matches_hull_test(tiny_lyft_pp):
     ground = pts[:, 2] < np.percentile(pts[:, 2], 10) + 0.3
     np.testing.assert_array_equal(np.sort(obj), np.sort(tau[inside]))
     np.testing.assert_array_equal(np.sort(bg), np.sort(tau[~inside & ~ground]))
-    # the paper's Fig. 4: mobile-object points are far less persistent than background
+    # the paper's Fig. 4, over every frame with scores (one frame may hold a skip or a food
+    # cart of the day, whose points are ephemeral background): mobile-object points are far
+    # less persistent than background
+    obj, bg = pp_object_background(ds, _frames_with_pp(ds), gt="label_full", min_height=0.3)
     assert obj.mean() < bg.mean() - 0.2
 
 

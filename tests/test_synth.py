@@ -295,8 +295,11 @@ def test_static_world_stays_mobile_objects_change(fmt, lyft, nusc):
             if attrs & {"object_action_parked", "vehicle.parked"}:
                 parked_same += d < 0.25  # the same spot, up to localization noise
     assert bg_n > 500 and mov_n > 100
-    assert bg_hit / bg_n > 0.7, bg_hit / bg_n
+    # "background" here is every unannotated point, so it includes what changes by design:
+    # the clutter of the day (bins, cones, skips, food carts) and the foliage's leaf clumps
+    assert bg_hit / bg_n > 0.6, bg_hit / bg_n
     assert mov_hit / mov_n < 0.3, mov_hit / mov_n
+    assert bg_hit / bg_n > mov_hit / mov_n + 0.4
     assert moving_n > 20 and moving_same / moving_n < 0.1
     assert parked_same >= 3  # the persistent parked cars
 

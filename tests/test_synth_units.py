@@ -14,7 +14,7 @@ from modest_bench.synth.scenario import points_in_boxes
 from modest_bench.synth.world import Ring
 
 
-@pytest.mark.parametrize("shape", meshes.SHAPES + meshes.CLUTTER)
+@pytest.mark.parametrize("shape", meshes.SHAPES + meshes.CLUTTER + meshes.BULKY)
 def test_object_mesh_bounds_are_the_box(shape):
     rng = np.random.default_rng(3)
     from modest_bench.synth.traffic import object_size

@@ -18,6 +18,11 @@ SHAPES = ("car", "truck", "bus", "other_vehicle", "emergency_vehicle", "pedestri
 # Movable clutter that changes between traversals but is no mobile-object class (wheelie
 # bins, traffic cones, road barriers): it makes seeds imperfect, as in real logs.
 CLUTTER = ("trash_bin", "traffic_cone", "barrier", "parked_bicycle", "construction_fence")
+# Bulky clutter of the day: a builder's skip, portable toilets, a food cart, a wrapped pallet
+# of deliveries. On real streets these stand in a parking slot for a day or a week, so they
+# are ephemeral across traversals and vehicle-sized: the false seeds the PP score cannot
+# reject (MODEST's own failure mode, paper Fig. 7).
+BULKY = ("skip", "portable_toilet", "food_cart", "pallet")
 # Foliage of one day (meshes.foliage): a porous crown or bush whose leaf clumps lie
 # differently on every drive (wind, growth, pruning), so its points persist only partly.
 FOLIAGE = ("crown", "bush")
@@ -196,6 +201,27 @@ def object_mesh(shape: str, l: float, w: float, h: float):
         # a mesh fence panel on two feet: the mesh wire returns like a sparse surface
         return merge([box([-hl, -0.02, 0.15], [hl, 0.02, h]), box([-hl, -hw, 0.0], [-hl + 0.6, hw, 0.15]),
                       box([hl - 0.6, -hw, 0.0], [hl, hw, 0.15])])
+    if shape == "skip":
+        # an open-top steel container with rubble heaped inside, short of the rim
+        t = 0.06
+        return merge([box([-hl, -hw, 0.0], [hl, hw, 0.12]),
+                      box([-hl, -hw, 0.12], [hl, -hw + t, h]), box([-hl, hw - t, 0.12], [hl, hw, h]),
+                      box([-hl, -hw, 0.12], [-hl + t, hw, h]), box([hl - t, -hw, 0.12], [hl, hw, h]),
+                      box([-hl + t, -hw + t, 0.12], [hl - t, hw - t, 0.65 * h])])
+    if shape == "portable_toilet":
+        return merge([box([-hl, -hw, 0.0], [hl, hw, 0.1]), box([-hl + 0.03, -hw + 0.03, 0.1], [hl - 0.03, hw - 0.03, h - 0.12]),
+                      box([-hl, -hw, h - 0.12], [hl, hw, h])])
+    if shape == "food_cart":
+        # a trailer kiosk on two wheels with a drawbar and a canopy on four posts
+        body = [box([-hl + 0.5, -0.8 * hw, 0.35], [hl, 0.8 * hw, 1.05]),
+                box([-hl, -0.05, 0.3], [-hl + 0.5, 0.05, 0.38])]
+        wheels = [box([0.2 * hl - 0.3, sy - 0.08, 0.0], [0.2 * hl + 0.3, sy + 0.08, 0.6])
+                  for sy in (-0.8 * hw + 0.1, 0.8 * hw - 0.1)]
+        posts = [box([px - 0.03, py - 0.03, 1.05], [px + 0.03, py + 0.03, h - 0.08])
+                 for px in (-hl + 0.55, hl - 0.05) for py in (-0.8 * hw, 0.8 * hw - 0.06)]
+        return merge(body + wheels + posts + [box([-hl + 0.45, -hw, h - 0.08], [hl, hw, h])])
+    if shape == "pallet":
+        return merge([box([-hl, -hw, 0.0], [hl, hw, 0.14]), box([-hl + 0.04, -hw + 0.04, 0.14], [hl - 0.04, hw - 0.04, h])])
     if shape in FOLIAGE:
         # layout from the size itself: the same crown on one drive, another the next day
         seed = int(np.frombuffer(np.array([l, w, h], np.float64).tobytes(), np.uint32).sum()) % (2 ** 31)

@@ -88,7 +88,7 @@ class SynthConfig:
     sweep_hz : nuScenes sweep rate (keyframes at 2 Hz are part of it); real: 20
     loc_noise : localization noise (standard deviation per axis), metres
     vehicle_density, parked_fraction, pedestrian_density, standing_density,
-    cyclist_density, clutter_density, cone_fraction : traffic and movable clutter (see
+    cyclist_density, clutter_density, cone_fraction, bulky_fraction : traffic and movable clutter (see
         traffic.draw_actors)
     annotate_range : annotate objects within this distance of the LiDAR, metres
     min_annotation_points : annotate only objects hit by at least this many points
@@ -122,6 +122,7 @@ class SynthConfig:
     cyclist_density: float = 0.2
     clutter_density: float = 1.0
     cone_fraction: float = 0.25
+    bulky_fraction: float = 0.17
     annotate_range: float = 100.0
     min_annotation_points: int = 1
     weak_return: float = 0.0
@@ -224,5 +225,5 @@ def _validate(cfg: SynthConfig) -> None:
     check("min_annotation_points", isinstance(cfg.min_annotation_points, int) and cfg.min_annotation_points >= 0,
           "an int >= 0")
     for name in ("vehicle_density", "parked_fraction", "pedestrian_density", "standing_density",
-                 "cyclist_density", "clutter_density", "cone_fraction"):
+                 "cyclist_density", "clutter_density", "cone_fraction", "bulky_fraction"):
         check(name, is_num(getattr(cfg, name)) and getattr(cfg, name) >= 0, "a float >= 0")

@@ -117,7 +117,8 @@ def plan(cfg: PR.SynthConfig, fmt: str, seed: int) -> Plan:
                                      vehicle_density=cfg.vehicle_density, parked_fraction=cfg.parked_fraction,
                                      pedestrian_density=cfg.pedestrian_density,
                                      standing_density=cfg.standing_density, cyclist_density=cfg.cyclist_density,
-                                     clutter_density=cfg.clutter_density, cone_fraction=cfg.cone_fraction)
+                                     clutter_density=cfg.clutter_density, cone_fraction=cfg.cone_fraction,
+                                     bulky_fraction=cfg.bulky_fraction)
                 seq = Sequence(index=len(sequences), district=di, route=route, direction=direction, day=day,
                                ego_s0=s0, ego_speed=speed, actors=actors)
                 day += 1 + int(r.integers(0, 3))
@@ -155,7 +156,8 @@ def sensor_to_ego(cfg: PR.SynthConfig, fmt: str) -> np.ndarray:
 # Per-category reflectivity (paint, clothes)
 _REFL = {"pedestrian": (0.25, 0.45), "bicycle": (0.3, 0.5), "motorcycle": (0.4, 0.7), "trash_bin": (0.2, 0.4),
          "traffic_cone": (0.6, 0.95), "barrier": (0.6, 0.95), "crown": (0.2, 0.4), "bush": (0.2, 0.4),
-         "parked_bicycle": (0.3, 0.5), "construction_fence": (0.5, 0.8)}
+         "parked_bicycle": (0.3, 0.5), "construction_fence": (0.5, 0.8), "skip": (0.2, 0.5),
+         "portable_toilet": (0.4, 0.7), "food_cart": (0.3, 0.7), "pallet": (0.4, 0.8)}
 
 
 @dataclass

@@ -3,7 +3,8 @@
 Every traversal (one drive on one day) draws its own mobile objects, except the
 *persistent* parked cars of the district, which stand in the same slot on every day
 (the case where ephemerality, and so the PP score, cannot tell them from background).
-It also draws the clutter of the day (bins, cones, barriers, parked bicycles: no
+It also draws the clutter of the day (bins, cones, barriers, parked bicycles, and in some
+empty parking slots a skip, portable toilets, a food cart or pallets of deliveries: no
 mobile-object class, never annotated as one) and lays out the district's foliage anew
 (``meshes.foliage``: same place, other leaf clumps). Pedestrians walk alone or in pairs,
 stand alone or in groups of 2-4 (a tenth are children), wait at the crossings;
@@ -61,6 +62,14 @@ def object_size(category: str, rng) -> tuple:
         return float(u(1.6, 1.8)), float(u(0.45, 0.6)), float(u(0.95, 1.1))
     if category == "construction_fence":
         return float(u(3.3, 3.5)), 0.6, float(u(1.9, 2.1))
+    if category == "skip":
+        return float(u(3.6, 4.3)), float(u(1.7, 1.9)), float(u(1.1, 1.6))
+    if category == "portable_toilet":
+        return float(u(1.1, 1.25)), float(u(1.1, 1.2)), float(u(2.2, 2.4))
+    if category == "food_cart":
+        return float(u(2.6, 3.4)), float(u(1.6, 2.0)), float(u(2.2, 2.6))
+    if category == "pallet":
+        return float(u(1.15, 1.25)), float(u(0.95, 1.05)), float(u(0.9, 1.7))
     if category == "group":  # the footprint of 2-4 people standing together (draw_actors)
         return float(u(1.4, 2.2)), 0.8, 1.8
     raise ValueError(category)
@@ -119,6 +128,18 @@ def _fill_lane(rng, perimeter, density, min_gap, categories, keep_out=None):
     return out
 
 
+def _bulky(rng, s, side):
+    """One parking slot's bulky clutter of the day, centred at ``s`` on ``side``."""
+    kind = str(rng.choice(["skip", "portable_toilet", "food_cart", "pallet"], p=[0.35, 0.2, 0.2, 0.25]))
+    out = []
+    n = 2 if kind == "portable_toilet" else int(rng.integers(1, 4)) if kind == "pallet" else 1
+    for u in np.linspace(-0.8 * (n - 1), 0.8 * (n - 1), n):
+        size = object_size(kind, rng)
+        off = side * (W.PARKING + float(rng.uniform(-0.3, 0.3)))
+        out.append((kind, size, s + u, off, 1, 0.0, float(rng.normal(0, 0.06)), False))
+    return out
+
+
 def _group(rng, length, s, offset, spread=0.35):
     """2-4 people standing together within ``length`` metres of arc at ``s``, facing
     each other, a little apart across the walkway."""
@@ -135,7 +156,7 @@ def _group(rng, length, s, offset, spread=0.35):
 def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int, ego_speed: float,
                 vehicle_density: float = 1.2, parked_fraction: float = 0.45, pedestrian_density: float = 0.12,
                 standing_density: float = 0.1, cyclist_density: float = 0.2, clutter_density: float = 1.0,
-                cone_fraction: float = 0.25) -> Actors:
+                cone_fraction: float = 0.25, bulky_fraction: float = 0.17) -> Actors:
     """Draw the mobile objects of one traversal.
 
     Parameters
@@ -152,12 +173,16 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
     clutter_density : bins and barriers per 100 m of each side, among the standing people
     cone_fraction : half the share of the empty parking slots holding cones, a barrier, a fence
         panel or bins put out for collection
+    bulky_fraction : share of the other empty parking slots holding bulky clutter of the day
+        (meshes.BULKY: a skip, two portable toilets, a food cart, pallets of deliveries)
 
     Clutter (meshes.CLUTTER) changes between traversals like the mobile objects, but it is
     no mobile-object class: each format's writer annotates it only if its taxonomy has
     it (nuScenes cones and barriers), never as a mobile object.
     """
     P = district.ring.perimeter
+    # the bulky clutter has its own stream, so its share changes nothing else of the day
+    bulky_rng = np.random.default_rng(rng.integers(2 ** 63))
     rows = []  # (category, (l, w, h), s0, offset, direction, speed, yaw_jitter, persistent)
     names = [m[0] for m in VEHICLE_MIX]
     shares = np.array([m[2] for m in VEHICLE_MIX])
@@ -243,6 +268,8 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
                                side * float(rng.uniform(11.5, 11.6)), spread=0.0)
         for k in sorted(empty):
             if rng.random() >= 2 * cone_fraction:
+                if bulky_rng.random() < bulky_fraction / max(1.0 - 2 * cone_fraction, 1e-9):
+                    rows += _bulky(bulky_rng, (k + 0.5) * W.PARKING_SLOT, side)
                 continue
             u0 = rng.random()
             if u0 < 0.4:  # a row of cones along the slot

@@ -22,8 +22,9 @@ everything in the district mesh (buildings, walls, hedges, trunks, furniture, th
 persistent construction zone) is drawn once from the district's seed and is the same on
 every traversal; ``foliage`` (crowns, loose bushes) stands in the same place every day
 but its leaf clumps are laid out anew on every drive (traffic.py), so it is only partly
-persistent; the mobile objects and the clutter of the day (traffic.py) change on every
-drive, except the persistent parked cars. The mobile objects never intersect the mesh.
+persistent; the mobile objects and the clutter of the day (traffic.py; the bulky part of
+it, skips and food carts in parking slots, is vehicle-sized and becomes MODEST's false
+seeds, as in real logs) change on every drive, except the persistent parked cars. The mobile objects never intersect the mesh.
 """
 
 from __future__ import annotations
