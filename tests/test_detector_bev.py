@@ -64,6 +64,67 @@ def test_targets_decode_round_trip():
     assert heat[0, i, j] == 1.0 and 0 < heat[0, i + 1, j] < 1
 
 
+def test_small_boxes_peak_on_their_own_heatmap():
+    g = Grid(cell=0.5, stride=2)
+    boxes = np.array([[10.3, -3.7, -1.0, 4.5, 1.9, 1.6, 0.3],
+                      [33.9, 12.2, -0.9, 0.7, 0.6, 1.8, -2.9],
+                      [20.2, 5.1, -1.2, 1.8, 0.6, 1.7, 1.0]])
+    heat, reg, mask = make_targets(boxes, g, small_area=1.5)
+    one, reg1, _ = make_targets(boxes, g)
+    assert heat.shape == (2, 80, 80) and one.shape == (1, 80, 80)
+    # the car peaks on map 0 only, the pedestrian and the cyclist on map 1 only
+    assert (heat[0] == 1.0).sum() == 1 and (heat[1] == 1.0).sum() == 2
+    assert heat[0, 10, 36] == 1.0 and heat[1, 33, 52] == 1.0 and heat[1, 20, 45] == 1.0
+    np.testing.assert_array_equal(heat.max(0), one[0])
+    np.testing.assert_array_equal(reg, reg1)
+    out, _ = decode(heat, reg, heat == 1.0, g, 0.5, 10)
+    np.testing.assert_allclose(out[np.lexsort((out[:, 1], out[:, 0]))], boxes[np.lexsort((boxes[:, 1], boxes[:, 0]))],
+                               atol=1e-5)
+
+
+def test_focal_loss_normalises_each_heatmap_by_its_own_peaks():
+    torch = pytest.importorskip("torch")
+    from modest_bench.detectors.bev_model import focal_loss
+
+    gen = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 2, 6, 7, generator=gen)
+    target = torch.rand(2, 2, 6, 7, generator=gen) * 0.9
+    target[0, 0, 1, 1] = target[1, 0, 3, 4] = target[0, 0, 5, 6] = 1.0   # three peaks on map 0
+    target[1, 1, 2, 2] = 1.0                                             # one on map 1
+    weight = torch.ones(2, 1, 6, 7)
+    both = focal_loss(logits, target, weight)
+    apart = sum(focal_loss(logits[:, c:c + 1], target[:, c:c + 1], weight) for c in range(2))
+    torch.testing.assert_close(both, apart)
+    # by hand for map 1: its single peak divides its loss by 1, not by the four peaks of both maps
+    p = torch.sigmoid(logits[:, 1]).clamp(1e-4, 1 - 1e-4)
+    t = target[:, 1]
+    pos = t.eq(1).float()
+    hand = -(torch.log(p) * (1 - p) ** 2 * pos + torch.log(1 - p) * p ** 2 * (1 - t) ** 4 * (1 - pos)).sum()
+    torch.testing.assert_close(focal_loss(logits[:, 1:], target[:, 1:], weight), hand)
+
+
+def test_neighbour_cells_regress_the_same_box():
+    """With reg_radius 1 a peak one cell off the centre decodes to the very box; where two
+    boxes are neighbours, each keeps its own centre cell."""
+    g = Grid(cell=0.5, stride=2)
+    boxes = np.array([[10.3, -3.7, -1.0, 4.5, 1.9, 1.6, 0.3],
+                      [11.6, -2.2, -0.9, 0.7, 0.6, 1.8, -2.9]])   # centre cells (10, 36) and (11, 37)
+    heat, reg, mask = make_targets(boxes, g, reg_radius=1)
+    assert (mask == 1.0).sum() == 2 and np.all(mask >= 0) and np.all(mask <= 1)
+    _, reg0, mask0 = make_targets(boxes, g, reg_radius=0)
+    np.testing.assert_array_equal(reg[:, mask0 == 1], reg0[:, mask0 == 1])
+    # a cell next to both centres goes to the smaller box (as a shared centre cell does)
+    for (i, j), want in (((9, 35), boxes[0]), ((11, 35), boxes[0]), ((10, 36), boxes[0]), ((12, 38), boxes[1]),
+                         ((11, 37), boxes[1]), ((10, 37), boxes[1]), ((11, 36), boxes[1])):
+        assert mask[i, j] > 0
+        peaks = np.zeros_like(heat[0], bool)
+        peaks[i, j] = True
+        out, _ = decode(np.ones_like(heat[0]), reg, peaks, g, 0.5, 10)
+        np.testing.assert_allclose(out[0], want, atol=1e-5)
+    # two cells away nothing is learnt
+    assert mask[8, 36] == 0 and mask[13, 37] == 0
+
+
 def test_grid_rejects_bad_spans():
     with pytest.raises(ConfigError, match="x_range"):
         Grid(x_range=(0.0, 81.0), cell=0.5, stride=2)

@@ -89,6 +89,26 @@ def test_refine_puts_a_drifted_box_back_on_the_ground():
     assert abs((out[2] + out[5] / 2) - (box[2] + box[5] / 2)) < 0.05
     np.testing.assert_array_equal(out[[0, 1, 3, 4, 6]], drifted[[0, 1, 3, 4, 6]])
     np.testing.assert_array_equal(br.refine(drifted[None], ground, f, None)[0], drifted)
+    # labels whose bottoms float (fitted seeds at range): the fitted bottom follows them,
+    # the ground rule does not
+    coef[0][0] = 0.3
+    up = br.refine(drifted[None], ground, f, coef, on_ground=False)[0]
+    down = br.refine(drifted[None], ground, f, coef)[0]
+    assert abs((up[2] - up[5] / 2) - (ground[0] + 0.3)) < 1e-9
+    assert abs((down[2] - down[5] / 2) - ground[0]) < 1e-9
+    assert abs((up[2] + up[5] / 2) - (down[2] + down[5] / 2)) < 1e-9
+
+
+def test_local_ground_ignores_a_kerb_and_a_slope():
+    """A road on a 3 % slope with a sidewalk 14 cm up beside the box: the ground under the
+    box is the road's (a low percentile of the cells, each against the plane at the cell)."""
+    rng = np.random.default_rng(5)
+    xy = rng.uniform([0, -20], [60, 20], size=(60000, 2))
+    z = -1.8 + 0.03 * xy[:, 0] + np.where(xy[:, 1] > 3.5, 0.14, 0.0) + rng.normal(0, 0.01, len(xy))
+    pf = br.PointFrame(np.column_stack([xy, z]))
+    for x in (12.0, 30.0):
+        g = pf.ground(np.array([x, 1.5, 0, 4.5, 1.9, 1.6, 0.0]))
+        assert abs(g - (-1.8 + 0.03 * x)) < 0.03, (x, g)
 
 
 def test_match_is_nearest_first_one_to_one():

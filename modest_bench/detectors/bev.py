@@ -124,10 +124,19 @@ class BEVDetector:
         and ignore the loss outside that view.
     min_radius : int
         Smallest heatmap Gaussian radius, head cells.
+    small_area : float
+        Boxes with a smaller footprint (m^2; people, bicycles) get their own heatmap
+        (:func:`~.bev_data.make_targets`); 0: one heatmap for every box.
+    reg_radius : int
+        Head cells around each box's centre cell that also learn its box (0: the centre
+        cell only; :func:`~.bev_data.make_targets`).
     refine, refine_frames : bool, int
         The second stage (:mod:`.bev_refine`): each box's bottom and top refitted from the
         points in and around it, by a ridge regression fitted after training on the
         network's proposals on up to ``refine_frames`` training frames.
+    refine_on_ground : bool
+        The second stage puts each box's bottom on the ground under it (the fitted top
+        stays); False: the fitted bottom (:func:`~.bev_refine.refine`).
     device : str
         ``auto`` (CUDA when torch sees one, else CPU), ``cpu`` or ``cuda``. CPU runs are
         bit-reproducible; CUDA runs are seeded but may differ in the last bits.
@@ -148,7 +157,8 @@ class BEVDetector:
                  z_range=(-3.0, 1.0), z_slices: int = 4, widths=(16, 24, 48), threads: int = 2,
                  augment: bool = True, rot_range: float = math.pi / 12, scale_range=(0.95, 1.05),
                  score_threshold: float = 0.05, nms_iou: float = 0.1, max_objects: int = 100,
-                 fov_filter: bool = True, min_radius: int = 1, refine: bool = True, refine_frames: int = 120,
+                 fov_filter: bool = True, min_radius: int = 1, reg_radius: int = 1, small_area: float = 1.5,
+                 refine: bool = True, refine_frames: int = 120, refine_on_ground: bool = True,
                  device: str = "auto", progress: bool = True):
         check_param("epochs", epochs, isinstance(epochs, int) and epochs >= 1, "an int >= 1", OWNER)
         check_param("batch_size", batch_size, isinstance(batch_size, int) and batch_size >= 1, "an int >= 1", OWNER)
@@ -161,6 +171,8 @@ class BEVDetector:
         check_param("nms_iou", nms_iou, isinstance(nms_iou, (int, float)) and 0 < nms_iou <= 1, "a float in (0, 1]", OWNER)
         check_param("max_objects", max_objects, isinstance(max_objects, int) and max_objects >= 1, "an int >= 1", OWNER)
         check_param("min_radius", min_radius, isinstance(min_radius, int) and min_radius >= 0, "an int >= 0", OWNER)
+        check_param("reg_radius", reg_radius, isinstance(reg_radius, int) and 0 <= reg_radius <= 3, "an int in [0, 3]",
+                    OWNER)
         check_param("device", device, device in DEVICES, "one of 'auto', 'cpu', 'cuda'", OWNER)
         check_param("rot_range", rot_range, isinstance(rot_range, (int, float)) and 0 <= rot_range <= math.pi,
                     "a float in [0, pi]", OWNER)
@@ -179,10 +191,19 @@ class BEVDetector:
         self.augment, self.rot_range, self.scale_range = bool(augment), float(rot_range), scale_range
         self.score_threshold, self.nms_iou, self.max_objects = float(score_threshold), float(nms_iou), max_objects
         self.fov_filter, self.min_radius, self.progress = bool(fov_filter), min_radius, bool(progress)
+        check_param("small_area", small_area, isinstance(small_area, (int, float)) and 0 <= small_area <= 20,
+                    "a float in [0, 20] (m^2; 0: one heatmap)", OWNER)
+        self.reg_radius, self.small_area = reg_radius, float(small_area)
         self.device = device
         check_param("refine_frames", refine_frames, isinstance(refine_frames, int) and refine_frames >= 1,
                     "an int >= 1", OWNER)
         self.refine, self.refine_frames = bool(refine), refine_frames
+        self.refine_on_ground = bool(refine_on_ground)
+
+    @property
+    def heads(self) -> int:
+        """Heatmaps of the network: 2 with :attr:`small_area`, else 1."""
+        return 2 if self.small_area > 0 else 1
 
     def config(self) -> dict:
         """Every option that changes a checkpoint or a prediction (not ``progress``). The
@@ -192,7 +213,9 @@ class BEVDetector:
                 "threads": self.threads, "augment": self.augment, "rot_range": self.rot_range,
                 "scale_range": list(self.scale_range), "score_threshold": self.score_threshold,
                 "nms_iou": self.nms_iou, "max_objects": self.max_objects, "fov_filter": self.fov_filter,
-                "min_radius": self.min_radius, "refine": self.refine, "refine_frames": self.refine_frames}
+                "min_radius": self.min_radius, "reg_radius": self.reg_radius, "small_area": self.small_area,
+                "refine": self.refine, "refine_frames": self.refine_frames,
+                "refine_on_ground": self.refine_on_ground}
 
     # ------------------------------------------------------------------ data
     def _load_frame(self, ds: Dataset, fid: str, labels_dir: Path | None):
@@ -227,11 +250,11 @@ class BEVDetector:
             pts, boxes = augment(pts, boxes, flip, angle, scale)
             mat = aug_matrix(flip, angle, scale)
         feats = bev_features(pts, g)
-        heat, reg, mask = make_targets(boxes, g, self.min_radius)
+        heat, reg, mask = make_targets(boxes, g, self.min_radius, self.reg_radius, self.small_area)
         if self.fov_filter:
             weight = fov_mask(g, fr["calib"], fr["image_size"], mat, scale)
             # a labelled centre always counts, even at the margin of the view
-            weight = np.maximum(weight, mask)
+            weight = np.maximum(weight, (mask >= 1.0).astype(weight.dtype))
         else:
             weight = np.ones_like(mask)
         return feats, heat, reg, mask, weight
@@ -264,11 +287,12 @@ class BEVDetector:
         device = resolve_device(self.device)
         with _torch_state(torch, self.threads, device):
             torch.manual_seed(seed)
-            model = BEVNet(self.grid.channels, self.widths, self.grid.stride)
+            model = BEVNet(self.grid.channels, self.widths, self.grid.stride, self.heads)
             if init_checkpoint is not None:
                 ck = _load_checkpoint(torch, init_checkpoint)
-                if ck["grid"] != self.grid.to_dict() or ck["widths"] != list(self.widths):
-                    raise ConfigError(f"warm start from {init_checkpoint}: its grid/widths differ from this "
+                if (ck["grid"] != self.grid.to_dict() or ck["widths"] != list(self.widths)
+                        or ck.get("heads", 1) != self.heads):
+                    raise ConfigError(f"warm start from {init_checkpoint}: its grid/widths/heatmaps differ from this "
                                       "detector's options")
                 model.load_state_dict(ck["state_dict"])
             model.to(device)
@@ -304,7 +328,7 @@ class BEVDetector:
                 raise WorkError(f"bev training diverged (loss {log}); lower --lr")
             refine_coef, n_fit = self._fit_refine(torch, model, samples, device) if self.refine else (None, 0)
         ckpt = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "grid": self.grid.to_dict(),
-                "widths": list(self.widths), "state_dict": state, "refine": refine_coef,
+                "widths": list(self.widths), "heads": self.heads, "state_dict": state, "refine": refine_coef,
                 "train": {"seed": int(seed), "frames": len(samples), "boxes": int(n_boxes), "refine_fit": int(n_fit),
                           "split": split, "config": json.dumps(self.config(), sort_keys=True)}}
         path = workdir / "bev.pt"
@@ -333,7 +357,7 @@ class BEVDetector:
                 pk = peaks(heat)
                 heat, reg, pk = heat.cpu().numpy(), reg.cpu().numpy(), pk.cpu().numpy()
                 for b, fr in enumerate(batch):
-                    yield (fr, *det._frame_boxes(fr, heat[b, 0], reg[b], pk[b, 0]))
+                    yield (fr, *det._frame_boxes(fr, heat[b], reg[b], pk[b]))
 
     def _fit_refine(self, torch, model, samples, device):
         """The second stage's ridge fit: the trained network's proposals on (up to
@@ -368,7 +392,7 @@ class BEVDetector:
         preds = {}
         device = resolve_device(self.device)
         with _torch_state(torch, self.threads, device):
-            model = BEVNet(grid.channels, tuple(ck["widths"]), grid.stride)
+            model = BEVNet(grid.channels, tuple(ck["widths"]), grid.stride, int(ck.get("heads", 1)))
             try:
                 model.load_state_dict(ck["state_dict"])
             except RuntimeError as e:
@@ -382,7 +406,7 @@ class BEVDetector:
                 for fr, boxes, scores in self._infer(torch, model, batch, device, grid):
                     if coef is not None and len(boxes):
                         ground, f = bev_refine.box_features(bev_refine.PointFrame(fr["points"]), boxes)
-                        boxes = bev_refine.refine(boxes, ground, f, coef)
+                        boxes = bev_refine.refine(boxes, ground, f, coef, self.refine_on_ground)
                     preds[fr["id"]] = self._frame_labels(fr, boxes, scores)
                 bar.update(len(batch))
             bar.close()

@@ -132,28 +132,51 @@ def gaussian_radius(length: float, width: float, min_overlap: float = 0.1) -> fl
     return min(r1, r2, r3)
 
 
-def make_targets(boxes: np.ndarray, grid: Grid, min_radius: int = 1):
+def size_group(boxes: np.ndarray, small_area: float) -> np.ndarray:
+    """(M,) heatmap of each box: 0 for vehicles, 1 for footprints under ``small_area`` m^2
+    (people, bicycles); all 0 when ``small_area`` is 0 (one heatmap)."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    return ((boxes[:, 3] * boxes[:, 4]) < small_area).astype(np.int64)
+
+
+def make_targets(boxes: np.ndarray, grid: Grid, min_radius: int = 1, reg_radius: int = 0,
+                 small_area: float = 0.0):
     """CenterPoint targets for one frame.
 
     Parameters
     ----------
     boxes : ndarray of shape (M, 7), LiDAR ``x y z l w h yaw``
+    small_area : float
+        With a value > 0, boxes with a footprint under it (m^2) peak on a second heatmap
+        (:func:`size_group`), as CenterPoint gives small classes their own head: the focal
+        loss normalises each heatmap by its own peaks, so the few people do not drown in
+        the cars' loss and their scores are comparable with each other.
+    reg_radius : int
+        Also regress the box from the head cells up to this many cells from its centre
+        cell, weighted by the heatmap's Gaussian there. The peak the decoder picks is often
+        a neighbour of the centre cell (a car spans four head cells); trained only at the
+        centre, the network's offsets and sizes are untrained there and come out short.
 
     Returns
     -------
-    heatmap : ndarray (1, hx, hy) float32, Gaussian peaks of 1 at the box centres
-    reg : ndarray (8, hx, hy) float32, :data:`REG_NAMES` at the centre cells
-    reg_mask : ndarray (hx, hy) float32, 1 at centre cells
+    heatmap : ndarray (G, hx, hy) float32, Gaussian peaks of 1 at the box centres (G = 2
+        with ``small_area``, else 1)
+    reg : ndarray (8, hx, hy) float32, :data:`REG_NAMES` at the centre (and nearby) cells
+    reg_mask : ndarray (hx, hy) float32, the regression weight: 1 at centre cells, the
+        Gaussian at the other cells within ``reg_radius``, 0 elsewhere
     """
     hx, hy = grid.out_shape
-    heat = np.zeros((hx, hy), np.float32)
+    heats = np.zeros((2 if small_area > 0 else 1, hx, hy), np.float32)
     reg = np.zeros((len(REG_NAMES), hx, hy), np.float32)
     mask = np.zeros((hx, hy), np.float32)
     oc = grid.out_cell
     boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    groups = size_group(boxes, small_area)
     # larger boxes first, so a small box's regression target wins a shared cell
     order = np.argsort(-(boxes[:, 3] * boxes[:, 4]), kind="mergesort")
-    for b in boxes[order]:
+    centres = []
+    for b, group in zip(boxes[order], groups[order]):
+        heat = heats[group]
         fx = (b[0] - grid.x_range[0]) / oc
         fy = (b[1] - grid.y_range[0]) / oc
         i, j = int(math.floor(fx)), int(math.floor(fy))
@@ -166,10 +189,19 @@ def make_targets(boxes: np.ndarray, grid: Grid, min_radius: int = 1):
         dj = np.arange(j0, j1)[None, :] - j
         g = np.exp(-(di * di + dj * dj) / (2 * sigma * sigma)).astype(np.float32)
         np.maximum(heat[i0:i1, j0:j1], g, out=heat[i0:i1, j0:j1])
-        reg[:, i, j] = (fx - i, fy - j, b[2], math.log(b[3]), math.log(b[4]), math.log(b[5]),
-                        math.sin(b[6]), math.cos(b[6]))
+        rest = (b[2], math.log(b[3]), math.log(b[4]), math.log(b[5]), math.sin(b[6]), math.cos(b[6]))
+        for a in range(max(0, i - reg_radius), min(hx, i + reg_radius + 1)):
+            for c in range(max(0, j - reg_radius), min(hy, j + reg_radius + 1)):
+                if (a, c) == (i, j) or mask[a, c] >= 1.0:
+                    continue
+                reg[:, a, c] = (fx - a, fy - c, *rest)
+                mask[a, c] = math.exp(-((a - i) ** 2 + (c - j) ** 2) / (2 * sigma * sigma))
+        centres.append((i, j, (fx - i, fy - j, *rest)))
+    # centre cells last: no neighbour of another box overwrites a box's own centre
+    for i, j, t in centres:
+        reg[:, i, j] = t
         mask[i, j] = 1.0
-    return heat[None], reg, mask
+    return heats, reg, mask
 
 
 def decode(heat: np.ndarray, reg: np.ndarray, peaks: np.ndarray, grid: Grid,
@@ -178,19 +210,21 @@ def decode(heat: np.ndarray, reg: np.ndarray, peaks: np.ndarray, grid: Grid,
 
     Parameters
     ----------
-    heat : ndarray (hx, hy), scores in [0, 1]
+    heat : ndarray (hx, hy) or (G, hx, hy), scores in [0, 1] (one map per size group)
     reg : ndarray (8, hx, hy), :data:`REG_NAMES`
-    peaks : ndarray (hx, hy) bool, local maxima of ``heat``
+    peaks : ndarray shaped like ``heat``, bool, local maxima of ``heat``
 
     Returns
     -------
     boxes : ndarray (K, 7) LiDAR boxes; scores : ndarray (K,), descending
     """
+    hx, hy = grid.out_shape
+    heat, peaks = heat.reshape(-1, hx * hy), peaks.reshape(-1, hx * hy)
+    # a peak of any group's map; the regression map is shared, so the cell is what counts
     cand = np.flatnonzero(peaks.ravel() & (heat.ravel() >= score_threshold))
     s = heat.ravel()[cand]
     order = np.argsort(-s, kind="mergesort")[:max_objects]
-    cand, s = cand[order], s[order]
-    hx, hy = grid.out_shape
+    cand, s = cand[order] % (hx * hy), s[order]
     i, j = cand // hy, cand % hy
     r = reg.reshape(len(REG_NAMES), -1)[:, cand].astype(np.float64)
     oc = grid.out_cell

@@ -17,14 +17,14 @@ def _cbr(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
 
 
 class BEVNet(nn.Module):
-    """BEV grid ``(B, C, nx, ny)`` -> heatmap logits ``(B, 1, nx/s, ny/s)`` and regression
-    ``(B, 8, nx/s, ny/s)``, ``s`` = ``stride`` (1, 2, 4 or 8).
+    """BEV grid ``(B, C, nx, ny)`` -> heatmap logits ``(B, G, nx/s, ny/s)`` (one map per size
+    group, ``heads``) and regression ``(B, 8, nx/s, ny/s)``, ``s`` = ``stride`` (1, 2, 4 or 8).
 
     The backbone reaches the head resolution with strided convolutions, goes two more
     times coarser for context, and comes back with one transposed convolution and a skip.
     """
 
-    def __init__(self, in_channels: int, widths=(16, 24, 48), stride: int = 2):
+    def __init__(self, in_channels: int, widths=(16, 24, 48), stride: int = 2, heads: int = 1):
         super().__init__()
         c0, c1, c2 = widths
         layers, cin = [], in_channels
@@ -40,7 +40,7 @@ class BEVNet(nn.Module):
         # one shared 3x3 layer feeds both 1x1 heads: most of a CPU budget goes to the
         # full-resolution layers, so they are kept few
         self.fuse = nn.Sequential(_cbr(2 * c1, c1), _cbr(c1, c1))
-        self.heat = nn.Conv2d(c1, 1, 1)
+        self.heat = nn.Conv2d(c1, heads, 1)
         self.reg = nn.Conv2d(c1, len(REG_NAMES), 1)
         # start the heatmap at a prior of 0.01 so the focal loss does not explode (CenterNet)
         nn.init.constant_(self.heat.bias, -4.6)
@@ -54,24 +54,26 @@ class BEVNet(nn.Module):
 
 def focal_loss(logits, target, weight):
     """CenterNet's penalty-reduced focal loss (alpha 2, beta 4), summed over the cells with
-    ``weight`` 1 and divided by the number of peaks (at least 1)."""
+    ``weight`` 1 and divided by the number of peaks (at least 1), each heatmap (channel) by
+    its own peaks; the channels' losses are added."""
     p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
     pos = target.eq(1).float()
     neg = 1 - pos
     pos_l = torch.log(p) * (1 - p) ** 2 * pos
     neg_l = torch.log(1 - p) * p ** 2 * (1 - target) ** 4 * neg
-    n = (pos * weight).sum().clamp(min=1.0)
-    return -((pos_l + neg_l) * weight).sum() / n
+    n = (pos * weight).sum(dim=(0, 2, 3)).clamp(min=1.0)
+    return -(((pos_l + neg_l) * weight).sum(dim=(0, 2, 3)) / n).sum()
 
 
 def reg_loss(pred, target, mask):
-    """L1 over the 8 regression channels at the centre cells, per box."""
+    """L1 over the 8 regression channels, weighted by ``mask`` (1 at the centre cells, less
+    around them), per box (divided by the number of centre cells)."""
     m = mask.unsqueeze(1)
-    n = mask.sum().clamp(min=1.0)
+    n = mask.ge(1.0).sum().clamp(min=1.0)
     return (F.l1_loss(pred * m, target * m, reduction="sum")) / n
 
 
 def peaks(heat, kernel: int = 3):
-    """Bool mask of local maxima of ``heat`` (B, 1, H, W) over a ``kernel`` window."""
+    """Bool mask of local maxima of ``heat`` (B, G, H, W) over a ``kernel`` window, per map."""
     mx = F.max_pool2d(heat, kernel, 1, kernel // 2)
     return heat.eq(mx)

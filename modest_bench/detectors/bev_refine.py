@@ -30,6 +30,13 @@ GROUND_RING = 2.0
 PLANE_RANGE = 40.0
 #: a cell whose lowest return lies within this of the plane (m) is a ground cell
 GROUND_BAND = 0.2
+#: around a box, the cells within this of the frame's plane (m) are its ground candidates,
+#: and its ground is this percentile of them: at range the extrapolated plane is off by
+#: more than GROUND_BAND, and a cell's lowest return is often above the road (a kerb, the
+#: object's own lowest returns, clutter), never below it. Measured on the demo world against
+#: GT box bottoms (the median of +0.24 m at 50-80 m becomes +0.07 m; 0-50 m within 1 cm).
+LOCAL_BAND = 0.4
+LOCAL_PERCENTILE = 20.0
 #: footprint margin (m) for a box's inner points, and the band above the ground they may
 #: occupy (below: ground returns; above: overhanging trees, signs)
 INNER_MARGIN = 0.15
@@ -83,9 +90,10 @@ class PointFrame:
         return None if coef is None else tuple(float(v) for v in coef)
 
     def ground(self, box) -> float:
-        """Ground height under ``box``: the frame's plane there, moved to the median of the
-        ground cells around the box where there are any (a local slope or kerb). NaN
-        without a plane."""
+        """Ground height under ``box``: the frame's plane there, moved to the
+        :data:`LOCAL_PERCENTILE` of the ground cells around the box (within
+        :data:`LOCAL_BAND` of the plane) where there are any: a local slope, a crowned
+        road. NaN without a plane."""
         if self.plane is None:
             return math.nan
         g = self.plane[0] + self.plane[1] * box[0] + self.plane[2] * box[1]
@@ -95,9 +103,13 @@ class PointFrame:
         lo, hi = np.maximum(lo, 0), np.minimum(hi, self.shape)
         if np.any(hi <= lo):
             return float(g)
-        cells = self.zmin[lo[0]:hi[0], lo[1]:hi[1]].ravel() - g
-        cells = cells[np.abs(cells) < GROUND_BAND]
-        return float(g + np.median(cells)) if len(cells) else float(g)
+        # each cell against the plane at the cell, so a slope does not bias the percentile
+        ii, jj = np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij")
+        cx = self.origin[0] + (ii.ravel() + 0.5) * GROUND_CELL
+        cy = self.origin[1] + (jj.ravel() + 0.5) * GROUND_CELL
+        cells = self.zmin[lo[0]:hi[0], lo[1]:hi[1]].ravel() - (self.plane[0] + self.plane[1] * cx + self.plane[2] * cy)
+        cells = cells[np.abs(cells) < LOCAL_BAND]
+        return float(g + np.percentile(cells, LOCAL_PERCENTILE)) if len(cells) else float(g)
 
     def inner_z(self, box, ground: float) -> np.ndarray:
         """z of the returns inside ``box``'s footprint (plus a margin), in the band above ``ground``."""
@@ -157,15 +169,20 @@ def fit(features: np.ndarray, targets: np.ndarray) -> list | None:
     return [[float(v) for v in coef[:, 0]], [float(v) for v in coef[:, 1]]]
 
 
-def refine(boxes: np.ndarray, ground: np.ndarray, features: np.ndarray, coef) -> np.ndarray:
+def refine(boxes: np.ndarray, ground: np.ndarray, features: np.ndarray, coef, on_ground: bool = True) -> np.ndarray:
     """Boxes with z and height from the fitted ends; unchanged where ``coef`` is None or a
-    box has no ground. Heights stay >= 0.2 m."""
+    box has no ground. Heights stay >= 0.2 m.
+
+    ``on_ground``: the bottom is the ground itself, not the fitted bottom. A mobile object
+    stands on the road, in every dataset; what the labels say about bottoms is the least
+    trustworthy thing they hold (a fitted seed ends at its lowest return, which at range is
+    well above the road), and a learnt bottom passes that float on to the next round."""
     out = np.array(boxes, np.float64).reshape(-1, 7)
     if coef is None or not len(out):
         return out
     ok = np.isfinite(ground)
     w = np.asarray(coef, np.float64)
-    bottom = features[ok] @ w[0]
+    bottom = np.zeros(int(ok.sum())) if on_ground else features[ok] @ w[0]
     top = np.maximum(features[ok] @ w[1], bottom + 0.2)
     out[ok, 2] = ground[ok] + (bottom + top) / 2
     out[ok, 5] = top - bottom
