@@ -173,8 +173,9 @@ def draw_actors(district: W.District, rng, *, ego_s0: float, ego_direction: int,
     clutter_density : bins and barriers per 100 m of each side, among the standing people
     cone_fraction : half the share of the empty parking slots holding cones, a barrier, a fence
         panel or bins put out for collection
-    bulky_fraction : share of the other empty parking slots holding bulky clutter of the day
-        (meshes.BULKY: a skip, two portable toilets, a food cart, pallets of deliveries)
+    bulky_fraction : share of the empty parking slots holding bulky clutter of the day
+        (meshes.BULKY: a skip, two portable toilets, a food cart, pallets of deliveries),
+        taken from the slots without small clutter (so at most 1 - 2 * cone_fraction)
 
     Clutter (meshes.CLUTTER) changes between traversals like the mobile objects, but it is
     no mobile-object class: each format's writer annotates it only if its taxonomy has
