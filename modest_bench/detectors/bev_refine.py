@@ -89,6 +89,10 @@ class PointFrame:
             use = np.abs(z - a @ coef) < GROUND_BAND
         return None if coef is None else tuple(float(v) for v in coef)
 
+    def plane_z(self, x, y):
+        """The frame's road plane at ``x, y`` (scalars or arrays)."""
+        return self.plane[0] + self.plane[1] * x + self.plane[2] * y
+
     def ground(self, box) -> float:
         """Ground height under ``box``: the frame's plane there, moved to the
         :data:`LOCAL_PERCENTILE` of the ground cells around the box (within
@@ -96,7 +100,7 @@ class PointFrame:
         road. NaN without a plane."""
         if self.plane is None:
             return math.nan
-        g = self.plane[0] + self.plane[1] * box[0] + self.plane[2] * box[1]
+        g = self.plane_z(box[0], box[1])
         reach = 0.5 * math.hypot(box[3], box[4]) + GROUND_RING
         lo = np.floor((np.asarray(box[:2]) - reach - self.origin) / GROUND_CELL).astype(np.int64)
         hi = np.floor((np.asarray(box[:2]) + reach - self.origin) / GROUND_CELL).astype(np.int64) + 1
@@ -107,7 +111,7 @@ class PointFrame:
         ii, jj = np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij")
         cx = self.origin[0] + (ii.ravel() + 0.5) * GROUND_CELL
         cy = self.origin[1] + (jj.ravel() + 0.5) * GROUND_CELL
-        cells = self.zmin[lo[0]:hi[0], lo[1]:hi[1]].ravel() - (self.plane[0] + self.plane[1] * cx + self.plane[2] * cy)
+        cells = self.zmin[lo[0]:hi[0], lo[1]:hi[1]].ravel() - self.plane_z(cx, cy)
         cells = cells[np.abs(cells) < LOCAL_BAND]
         return float(g + np.percentile(cells, LOCAL_PERCENTILE)) if len(cells) else float(g)
 

@@ -209,7 +209,8 @@ def object_mesh(shape: str, l: float, w: float, h: float):
                       box([-hl, -hw, 0.12], [-hl + t, hw, h]), box([hl - t, -hw, 0.12], [hl, hw, h]),
                       box([-hl + t, -hw + t, 0.12], [hl - t, hw - t, 0.65 * h])])
     if shape == "portable_toilet":
-        return merge([box([-hl, -hw, 0.0], [hl, hw, 0.1]), box([-hl + 0.03, -hw + 0.03, 0.1], [hl - 0.03, hw - 0.03, h - 0.12]),
+        return merge([box([-hl, -hw, 0.0], [hl, hw, 0.1]),
+                      box([-hl + 0.03, -hw + 0.03, 0.1], [hl - 0.03, hw - 0.03, h - 0.12]),
                       box([-hl, -hw, h - 0.12], [hl, hw, h])])
     if shape == "food_cart":
         # a trailer kiosk on two wheels with a drawbar and a canopy on four posts
@@ -221,7 +222,8 @@ def object_mesh(shape: str, l: float, w: float, h: float):
                  for px in (-hl + 0.55, hl - 0.05) for py in (-0.8 * hw, 0.8 * hw - 0.06)]
         return merge(body + wheels + posts + [box([-hl + 0.45, -hw, h - 0.08], [hl, hw, h])])
     if shape == "pallet":
-        return merge([box([-hl, -hw, 0.0], [hl, hw, 0.14]), box([-hl + 0.04, -hw + 0.04, 0.14], [hl - 0.04, hw - 0.04, h])])
+        return merge([box([-hl, -hw, 0.0], [hl, hw, 0.14]),
+                      box([-hl + 0.04, -hw + 0.04, 0.14], [hl - 0.04, hw - 0.04, h])])
     if shape in FOLIAGE:
         # layout from the size itself: the same crown on one drive, another the next day
         seed = int(np.frombuffer(np.array([l, w, h], np.float64).tobytes(), np.uint32).sum()) % (2 ** 31)

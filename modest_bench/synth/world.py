@@ -24,7 +24,8 @@ every traversal; ``foliage`` (crowns, loose bushes) stands in the same place eve
 but its leaf clumps are laid out anew on every drive (traffic.py), so it is only partly
 persistent; the mobile objects and the clutter of the day (traffic.py; the bulky part of
 it, skips and food carts in parking slots, is vehicle-sized and becomes MODEST's false
-seeds, as in real logs) change on every drive, except the persistent parked cars. The mobile objects never intersect the mesh.
+seeds, as in real logs) change on every drive, except the persistent parked cars. The
+mobile objects never intersect the mesh.
 """
 
 from __future__ import annotations
