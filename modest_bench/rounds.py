@@ -102,6 +102,7 @@ class PseudoLabels:
     nms_iou: float = 0.1
     min_score: float = 0.0
     fov: bool = True
+    min_score_small: float | None = None
     kind = "pseudo-labels"
 
     @property
@@ -127,7 +128,8 @@ class PseudoLabels:
         filter_pseudo_labels(ctx.data, pred, out, split="train", use_pp=self.pp_filter,
                              percentile=self.percentile, gamma=self.gamma, nms_iou=self.nms_iou,
                              min_score=self.min_score, fov=self.fov, workers=ctx.workers, executor=ctx.executor,
-                             ray_address=ctx.ray_address, overwrite=True, progress=ctx.progress)
+                             ray_address=ctx.ray_address, overwrite=True, progress=ctx.progress,
+                             min_score_small=self.min_score_small)
 
 
 def label_source_from_config(cfg: dict):

@@ -49,6 +49,10 @@ from .pp_score import load_pp_score, read_manifest
 __all__ = ["pseudo_label_keep_reference", "pseudo_label_keep", "filter_frame", "filter_pseudo_labels",
            "run_pseudo_label_filter"]
 
+#: footprint (m^2) under which ``min_score_small`` applies: people and bicycles, the boxes
+#: the ``bev`` detector puts on its second heatmap (its ``small_area``)
+SMALL_AREA = 1.5
+
 
 # ----------------------------------------------------------------------------- decision
 def pseudo_label_keep_reference(points, boxes, pp=None, percentile: float = 20.0,
@@ -156,7 +160,8 @@ def pseudo_label_keep(points, boxes, pp=None, percentile: float = 20.0, gamma: f
 
 # ----------------------------------------------------------------------------- per frame
 def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.0, gamma: float = 0.7,
-                 nms_iou: float = 0.1, min_score: float = 0.0, fast: bool = True, image_size=None):
+                 nms_iou: float = 0.1, min_score: float = 0.0, fast: bool = True, image_size=None,
+                 min_score_small: float | None = None):
     """Filter one frame's predictions.
 
     Parameters
@@ -169,6 +174,9 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
     image_size : (width, height) or None
         The frame's image: boxes whose centre projects outside it are dropped after NMS
         (None: no FOV filter).
+    min_score_small : float or None
+        The score floor of boxes with a footprint under :data:`SMALL_AREA` (people,
+        bicycles) instead of ``min_score`` (None: the same floor).
 
     Returns
     -------
@@ -184,7 +192,10 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
     if labels.score is None:  # unscored boxes: no score cut, NMS keeps file order
         scores, alive = np.zeros(n), np.ones(n, bool)
     else:
-        scores, alive = labels.score, labels.score >= min_score
+        floor = np.full(n, float(min_score))
+        if min_score_small is not None:
+            floor[labels.dims[:, 1] * labels.dims[:, 2] < SMALL_AREA] = min_score_small
+        scores, alive = labels.score, labels.score >= floor
     stats["low_score"] = int((~alive).sum())
     boxes = labels_to_lidar(labels, calib)
     decide = pseudo_label_keep if fast else pseudo_label_keep_reference
@@ -205,7 +216,8 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
 
 
 def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percentile: float,
-                gamma: float, nms_iou: float, min_score: float, fast: bool, fov: bool, fid: str):
+                gamma: float, nms_iou: float, min_score: float, fast: bool, fov: bool,
+                min_score_small: float | None, fid: str):
     """Worker: (frame, label text, stats) of one frame."""
     data = Dataset(root)
     labels = read_labels(Path(pred_dir) / f"{fid}.txt")
@@ -218,7 +230,7 @@ def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percen
         pp = load_pp_score(root, fid)
     image_size = data.image_size(fid) if fov else None
     kept, stats = filter_frame(labels, pts, data.calib(fid), pp, percentile, gamma, nms_iou, min_score, fast,
-                               image_size)
+                               image_size, min_score_small)
     stats["pp_filtered"] = pp is not None
     return fid, "".join(line + "\n" for line in kept.to_lines()), stats
 
@@ -227,7 +239,7 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                             percentile: float = 20.0, gamma: float = 0.7, nms_iou: float = 0.1,
                             min_score: float = 0.0, workers: int | None = None, executor: str = "local",
                             ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
-                            progress: bool = True, fov: bool = True) -> dict:
+                            progress: bool = True, fov: bool = True, min_score_small: float | None = None) -> dict:
     """:func:`filter_pseudo_labels`, returning ``{"out": Path, "frames": n, "totals": {...},
     "without_pp": [frames that had no PP score]}`` for reports."""
     owner = "filter_pseudo_labels"
@@ -238,6 +250,9 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
     check_param("nms_iou", nms_iou, isinstance(nms_iou, num) and 0 <= nms_iou <= 1, "a float in [0, 1]", owner)
     check_param("min_score", min_score, isinstance(min_score, num) and math.isfinite(min_score),
                 "a finite float", owner)
+    check_param("min_score_small", min_score_small,
+                min_score_small is None or (isinstance(min_score_small, num) and math.isfinite(min_score_small)),
+                "None or a finite float", owner)
     ds = Dataset(data)
     pred_dir, out_dir = Path(pred_dir), Path(out_dir)
     if not pred_dir.is_dir():
@@ -262,7 +277,8 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                             f"--data {ds.root}, or disable the PP filter)")
         no_pp = frozenset(manifest.get("skipped", {}))
     fn = partial(_filter_one, str(ds.root), str(pred_dir), bool(use_pp), no_pp, float(percentile),
-                 float(gamma), float(nms_iou), float(min_score), bool(fast), bool(fov))
+                 float(gamma), float(nms_iou), float(min_score), bool(fast), bool(fov),
+                 None if min_score_small is None else float(min_score_small))
     results = map_frames(fn, ids, workers=workers, executor=executor, ray_address=ray_address,
                          desc="pseudo-labels", progress=progress)
     totals = {"boxes": 0, "low_score": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
@@ -281,7 +297,7 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
                          percentile: float = 20.0, gamma: float = 0.7, nms_iou: float = 0.1,
                          min_score: float = 0.0, workers: int | None = None, executor: str = "local",
                          ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
-                         progress: bool = True, fov: bool = True) -> Path:
+                         progress: bool = True, fov: bool = True, min_score_small: float | None = None) -> Path:
     """Turn a prediction folder into the next round's pseudo-labels.
 
     Parameters
@@ -304,6 +320,10 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
     fov : bool
         Keep only boxes whose centre projects into the frame's own camera image (the
         authors' ``fov_only=True``; they used one fixed image size per dataset).
+    min_score_small : float or None
+        The floor for footprints under :data:`SMALL_AREA` m^2 instead of ``min_score``: a
+        detector whose small objects peak on their own heatmap (``bev``) scores them on
+        their own scale.
 
     Returns
     -------
@@ -320,4 +340,4 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
     """
     return run_pseudo_label_filter(data, pred_dir, out_dir, split, use_pp, percentile, gamma, nms_iou,
                                    min_score, workers, executor, ray_address, overwrite, fast,
-                                   progress, fov)["out"]
+                                   progress, fov, min_score_small)["out"]

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from modest_bench.detectors import bev_refine
 from modest_bench.detectors.base import get_detector
 from modest_bench.detectors.bev_data import Grid, augment, bev_features, decode, make_targets
 from modest_bench.errors import ConfigError, ContractError
@@ -45,23 +46,46 @@ def test_bev_features_match_brute_force():
     np.testing.assert_allclose(f[3], np.minimum(top, 1), rtol=1e-6)
 
 
-def test_targets_decode_round_trip():
+def _axis(boxes):
+    """The same boxes with their yaw modulo pi, in [-pi/2, pi/2) (the same footprints)."""
+    out = np.array(boxes, np.float64)
+    out[:, 6] = (out[:, 6] + np.pi / 2) % np.pi - np.pi / 2
+    return out
+
+
+@pytest.mark.parametrize("heading", ["axis", "signed"])
+def test_targets_decode_round_trip(heading):
     g = Grid(cell=0.5, stride=2)
     boxes = np.array([[10.3, -3.7, -1.0, 4.5, 1.9, 1.6, 0.3],
                       [33.9, 12.2, -0.9, 0.7, 0.6, 1.8, -2.9],
                       [60.1, 0.4, -1.1, 10.0, 2.5, 3.0, 1.6]])
-    heat, reg, mask = make_targets(boxes, g)
+    heat, reg, mask = make_targets(boxes, g, heading=heading)
     assert heat.shape == (1, 80, 80) and reg.shape == (8, 80, 80)
     assert mask.sum() == 3 and heat.max() == 1.0
     peaks = heat[0] == 1.0
-    out, scores = decode(heat[0], reg, peaks, g, 0.5, 10)
+    out, scores = decode(heat[0], reg, peaks, g, 0.5, 10, heading=heading)
     assert np.all(scores == 1.0)
     got = out[np.lexsort((out[:, 1], out[:, 0]))]
-    want = boxes[np.lexsort((boxes[:, 1], boxes[:, 0]))]
+    want = (_axis(boxes) if heading == "axis" else boxes)[np.lexsort((boxes[:, 1], boxes[:, 0]))]
     np.testing.assert_allclose(got, want, atol=1e-5)
     # the Gaussian falls off away from the centre
     i, j = int(10.3), int((-3.7 + 40) / 1.0)
     assert heat[0, i, j] == 1.0 and 0 < heat[0, i + 1, j] < 1
+
+
+def test_axis_heading_does_not_see_a_boxs_front():
+    """A box and the same box turned half a turn (a seed does not know the front) train the
+    very same targets with axis headings; with signed ones their yaw channels are opposite,
+    so a network taught both predicts their mean, about zero, and its yaw at random."""
+    g = Grid(cell=0.5, stride=2)
+    box = np.array([[20.3, 3.1, -1.0, 4.5, 1.9, 1.6, 0.7]])
+    turned = box.copy()
+    turned[0, 6] -= np.pi
+    for heading, same in (("axis", True), ("signed", False)):
+        a, b = make_targets(box, g, heading=heading)[1], make_targets(turned, g, heading=heading)[1]
+        assert np.allclose(a, b, atol=1e-6) == same
+    signed = make_targets(box, g, heading="signed")[1] + make_targets(turned, g, heading="signed")[1]
+    assert np.abs(signed[6:]).max() < 1e-6  # sin and cos of the two labels cancel
 
 
 def test_small_boxes_peak_on_their_own_heatmap():
@@ -78,8 +102,8 @@ def test_small_boxes_peak_on_their_own_heatmap():
     np.testing.assert_array_equal(heat.max(0), one[0])
     np.testing.assert_array_equal(reg, reg1)
     out, _ = decode(heat, reg, heat == 1.0, g, 0.5, 10)
-    np.testing.assert_allclose(out[np.lexsort((out[:, 1], out[:, 0]))], boxes[np.lexsort((boxes[:, 1], boxes[:, 0]))],
-                               atol=1e-5)
+    np.testing.assert_allclose(out[np.lexsort((out[:, 1], out[:, 0]))],
+                               _axis(boxes)[np.lexsort((boxes[:, 1], boxes[:, 0]))], atol=1e-5)
 
 
 def test_focal_loss_normalises_each_heatmap_by_its_own_peaks():
@@ -120,7 +144,7 @@ def test_neighbour_cells_regress_the_same_box():
         peaks = np.zeros_like(heat[0], bool)
         peaks[i, j] = True
         out, _ = decode(np.ones_like(heat[0]), reg, peaks, g, 0.5, 10)
-        np.testing.assert_allclose(out[0], want, atol=1e-5)
+        np.testing.assert_allclose(out[0], _axis(want[None])[0], atol=1e-5)
     # two cells away nothing is learnt
     assert mask[8, 36] == 0 and mask[13, 37] == 0
 
@@ -241,6 +265,37 @@ def test_second_stage_fits_boxes_to_their_points(scene, trained, tmp_path):
     e2, n2 = _vertical_error(pred, gt, frames)
     assert n1 > 20 and n2 == n1  # the same boxes in BEV, only z and height change
     assert e2 < 0.75 * e1, (e2, e1)
+
+
+def _size_error(pred_dir, gt_dir, frames):
+    """Mean |l| + |w| error (m) of predictions within 1 m of a GT centre, and their loc/ry/h."""
+    err, rest = [], []
+    for f in frames:
+        g, p = read_labels(Path(gt_dir) / f"{f}.txt"), read_labels(Path(pred_dir) / f"{f}.txt")
+        for i in range(len(p)):
+            d = np.hypot(g.loc[:, 0] - p.loc[i, 0], g.loc[:, 2] - p.loc[i, 2])
+            if len(d) and d.min() < 1.0:
+                j = int(np.argmin(d))  # KITTI dims are h, w, l
+                err.append(abs(p.dims[i, 2] - g.dims[j, 2]) + abs(p.dims[i, 1] - g.dims[j, 1]))
+        rest.append(np.column_stack([p.loc, p.ry, p.dims[:, 0]]))
+    return float(np.mean(err)), np.concatenate(rest)
+
+
+def test_second_stage_refits_extents(scene, trained, tmp_path):
+    """refine_extents (the default): the same network and the same boxes but for their
+    length and width, which the fit on the training frames brings no further from GT than
+    the network's own sizes (``refine_extents=False`` on the same checkpoint)."""
+    _, ckpt, pred = trained
+    frames = (scene / "ImageSets" / "test.txt").read_text().split()
+    gt = scene / "training" / "label_2"
+    coef = torch.load(ckpt, weights_only=True)["refine_bev"]
+    assert len(coef) == 2 and coef[0] is not None  # one fit per footprint group; the scene has cars
+    assert all(len(axis) == len(bev_refine.EXTENT_FEATURES) for g in coef if g is not None for axis in g)
+    get_detector("bev", refine_extents=False, **FAST).predict(scene, "test", ckpt, tmp_path / "off")
+    e_on, rest_on = _size_error(pred, gt, frames)
+    e_off, rest_off = _size_error(tmp_path / "off", gt, frames)
+    np.testing.assert_array_equal(rest_on, rest_off)
+    assert e_on <= e_off + 0.05, (e_on, e_off)
 
 
 def test_predictions_follow_the_contract(scene, trained):

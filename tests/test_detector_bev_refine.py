@@ -8,6 +8,7 @@ import math
 import numpy as np
 
 from modest_bench.detectors import bev_refine as br
+from modest_bench.detectors.bev_data import size_group
 from modest_bench.geometry import points_in_boxes
 
 
@@ -97,6 +98,65 @@ def test_refine_puts_a_drifted_box_back_on_the_ground():
     assert abs((up[2] - up[5] / 2) - (ground[0] + 0.3)) < 1e-9
     assert abs((down[2] - down[5] / 2) - ground[0]) < 1e-9
     assert abs((up[2] + up[5] / 2) - (down[2] + down[5] / 2)) < 1e-9
+
+
+def test_extents_measure_the_returns_along_the_box_axes():
+    rng = np.random.default_rng(4)
+    pts, box = _scene(rng)
+    pf = br.PointFrame(pts)
+    grown = box.copy()
+    grown[3] += 0.25  # 4.25 x 2.0 proposal around a 4.0 x 1.8 car, its heading kept
+    grown[4] += 0.2
+    ground, _ = br.box_features(pf, grown[None])
+    ext = br.box_extents(pf, grown[None], ground)
+    # brute force: the car's returns above the ground band, in the car's own frame
+    u, v, z = pf.inner(grown, ground[0])
+    c, s = math.cos(box[6]), math.sin(box[6])
+    keep = pts[:, 2] >= ground[0] + br.INNER_BAND[0]
+    d = pts[keep, :2] - box[:2]
+    uu, vv = d @ [c, s], d @ [-s, c]
+    inside = (np.abs(uu) <= grown[3] / 2 + br.INNER_MARGIN) & (np.abs(vv) <= grown[4] / 2 + br.INNER_MARGIN)
+    assert len(u) == inside.sum()
+    np.testing.assert_allclose(ext[0, 0], [1.0, 4.25, np.ptp(uu[inside])])
+    np.testing.assert_allclose(ext[0, 1], [1.0, 2.0, np.ptp(vv[inside])])
+    assert abs(ext[0, 0, 2] - 4.0) < 0.05 and abs(ext[0, 1, 2] - 1.8) < 0.05
+    # a law "size = extent of the returns" puts the proposal back to the car's size
+    law = [[0.0, 0.0, 1.0]] * 2
+    out = br.refine_extents(grown[None], ground, ext, [law])[0]
+    assert abs(out[3] - 4.0) < 0.05 and abs(out[4] - 1.8) < 0.05
+    np.testing.assert_array_equal(out[[0, 1, 2, 5, 6]], grown[[0, 1, 2, 5, 6]])
+    np.testing.assert_array_equal(br.refine_extents(grown[None], ground, ext, None)[0], grown)
+    # a box of the small group keeps its size where only the large group has a fit
+    np.testing.assert_array_equal(br.refine_extents(grown[None], ground, ext, [law, None], [1])[0], grown)
+
+
+def test_extent_fits_are_per_footprint_group():
+    """Large and small footprints follow different laws; each group's fit recovers its own
+    (a pooled fit would give the cyclists the cars' intercept), and a group with too few
+    samples gets no fit."""
+    rng = np.random.default_rng(7)
+    n = 200
+    boxes = np.zeros((2 * n, 7))
+    boxes[:n, 3:5] = np.column_stack([4.0 + rng.normal(0, 0.3, n), 1.8 + rng.normal(0, 0.1, n)])
+    boxes[n:, 3:5] = np.column_stack([1.7 + rng.normal(0, 0.1, n), 0.6 + rng.normal(0, 0.05, n)])
+    groups = size_group(boxes, 1.5)
+    np.testing.assert_array_equal(groups, np.r_[np.zeros(n), np.ones(n)])
+    pred, extent = boxes[:, 3:5], boxes[:, 3:5] - rng.uniform(0, 0.8, (2 * n, 2))
+    feats = np.stack([np.stack([np.ones(2 * n), pred[:, a], extent[:, a]], 1) for a in (0, 1)], 1)
+    # large: size = 0.5 + 0.9 extent; small: size = 0.4 + 0.6 pred
+    law = {0: (0.5, 0.0, 0.9), 1: (0.4, 0.6, 0.0)}
+    sizes = np.stack([np.einsum("kf,kf->k", feats[:, a], np.array([law[g] for g in groups])) for a in (0, 1)], 1)
+    coef = br.fit_extents(feats, sizes, groups)
+    out = br.refine_extents(boxes, np.zeros(2 * n), feats, coef, groups)
+    err = np.abs(out[:, 3:5] - sizes)
+    assert err.mean() < 0.02 and err.max() < 0.08, (err.mean(), err.max())
+    # one pooled fit for both groups misses the small ones by far more
+    pooled = br.fit_extents(feats, sizes, np.zeros(2 * n, np.int64))
+    assert pooled[1] is None
+    err_pooled = np.abs(br.refine_extents(boxes, np.zeros(2 * n), feats, pooled)[:, 3:5] - sizes)
+    assert err_pooled[n:].mean() > 3 * err[n:].mean() + 0.02, (err_pooled[n:].mean(), err[n:].mean())
+    few = br.fit_extents(feats[: n + 5], sizes[: n + 5], groups[: n + 5])
+    assert few[0] is not None and few[1] is None
 
 
 def test_local_ground_ignores_a_kerb_and_a_slope():

@@ -303,6 +303,18 @@ def test_filter_frame_scores_and_order():
     kept, stats = filter_frame(scored, pts, calib, None, nms_iou=0.1, min_score=0.8)
     np.testing.assert_array_equal(kept.loc, scored.loc[[1]])
     assert stats["low_score"] == 2
+    # a floor of its own for small footprints (< 1.5 m^2): a 0.6 x 0.6 m pedestrian at 0.5
+    # stays where the cars need 0.8; with one floor it goes
+    ped = np.array([[30.0, -4.0, 0.0, 0.6, 0.6, 1.7, 0.0]])
+    pts2 = np.concatenate([pts, ped[0, :3] + rng.uniform(-0.2, 0.2, (15, 3))])
+    both = lidar_to_labels(np.concatenate([boxes, ped]), calib, score=[0.4, 0.9, 0.7, 0.5])
+    kept, stats = filter_frame(both, pts2, calib, None, nms_iou=0.1, min_score=0.8, min_score_small=0.45)
+    np.testing.assert_array_equal(kept.loc, both.loc[[1, 3]])
+    assert stats["low_score"] == 2
+    kept, _ = filter_frame(both, pts2, calib, None, nms_iou=0.1, min_score=0.8)
+    np.testing.assert_array_equal(kept.loc, both.loc[[1]])
+    kept, _ = filter_frame(both, pts2, calib, None, nms_iou=0.1, min_score=0.3, min_score_small=0.6)
+    np.testing.assert_array_equal(kept.loc, both.loc[[1, 2]])  # the cars' floor lower, the ped's higher
     unscored = lidar_to_labels(boxes, calib)
     kept, stats = filter_frame(unscored, pts, calib, None, nms_iou=0.1, min_score=0.8)
     np.testing.assert_array_equal(kept.loc, unscored.loc[[0, 2]])  # file order decides; no score cut

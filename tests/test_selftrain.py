@@ -261,6 +261,21 @@ def test_min_score_floor_of_pseudo_labels(plugin, scene, seeds, tmp_path):
         assert r.exit_code == 0, r.output
         assert (r1_boxes(work) == 0) == want_empty
         assert json.loads((work / "selftrain.json").read_text())["label_source"]["min_score"] == float(floor)
+    # the small footprints' floor (< 1.5 m^2) is their own: above the oracle's 0.9 it drops
+    # the pedestrians and keeps every car
+    def r1_sizes(work):
+        return [bool(w * l < 1.5) for p in sorted((work / "round_01" / "labels").glob("*.txt"))
+                for _, w, l in read_labels(p).dims]
+
+    work = tmp_path / "wsmall"
+    r = runner.invoke(cli, ["selftrain", "--data", str(scene), "--seeds", str(seeds), "--detector", "tiny",
+                            "--rounds", "1", "--work", str(work), "--no-pp-filter", "--workers", "1",
+                            "--min-score", "0.5", "--min-score-small", "0.95"])
+    assert r.exit_code == 0, r.output
+    small = r1_sizes(tmp_path / "w0.5")
+    assert any(small) and not all(small)
+    assert r1_sizes(work) == [False] * small.count(False)
+    assert json.loads((work / "selftrain.json").read_text())["label_source"]["min_score_small"] == 0.95
 
 
 def test_self_training_frames_need_not_be_seed_frames(plugin, scene, seeds, tmp_path):

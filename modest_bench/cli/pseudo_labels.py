@@ -24,13 +24,15 @@ from .options import data_option, executor_options, split_option
               help="BEV NMS IoU threshold.")
 @click.option("--min-score", type=float, default=0.0, show_default=True,
               help="Drop predictions scoring below this first.")
+@click.option("--min-score-small", type=float, default=None,
+              help="The floor for footprints under 1.5 m^2 (people, bicycles) instead of --min-score.")
 @click.option("--no-fov-filter", "no_fov", is_flag=True,
               help="Keep boxes outside the camera view too (the authors keep only those whose "
                    "centre projects into the image).")
 @executor_options
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
-def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_iou, min_score, no_fov,
-                  workers, executor, ray_address, overwrite):
+def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_iou, min_score, min_score_small,
+                  no_fov, workers, executor, ray_address, overwrite):
     """Drop predicted boxes that hold no point or (MODEST) whose points are mostly
     persistent (PP percentile > gamma), then BEV NMS, then boxes outside the camera view; write Dynamic labels, one file a
     frame of SPLIT."""
@@ -38,7 +40,8 @@ def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_
 
     rep = run_pseudo_label_filter(data, pred_dir, out_dir, split=split, use_pp=not no_pp,
                                   percentile=percentile, gamma=gamma, nms_iou=nms_iou,
-                                  min_score=min_score, workers=workers, executor=executor,
+                                  min_score=min_score, min_score_small=min_score_small, workers=workers,
+                                  executor=executor,
                                   ray_address=ray_address, overwrite=overwrite, fov=not no_fov)
     t = rep["totals"]
     pp_part = "empty" if no_pp else "empty or persistent"

@@ -25,7 +25,10 @@ from .train import detector_options
               help="Evaluation protocol (default: by the dataset's source).")
 @click.option("--min-score", type=click.FloatRange(0, 1), default=None,
               help="Predictions below this score do not become pseudo-labels (default: the detector's "
-                   "pseudo_label_min_score; bev 0.3).")
+                   "pseudo_label_min_score; bev 0.4).")
+@click.option("--min-score-small", type=click.FloatRange(0, 1), default=None,
+              help="The same for footprints under 1.5 m^2, people and bicycles (default: the detector's "
+                   "pseudo_label_min_score_small; bev 0.3; else --min-score).")
 @click.option("--no-fov-filter", "no_fov", is_flag=True,
               help="Pseudo-labels keep boxes outside the camera view too (the authors keep only those "
                    "whose centre projects into the image).")
@@ -35,7 +38,7 @@ from .train import detector_options
 @seed_option
 @executor_options
 def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, warm_start, protocol, min_score,
-              no_fov, train_scenes, seed, workers, executor, ray_address):
+              min_score_small, no_fov, train_scenes, seed, workers, executor, ray_address):
     """Self-train a detector; prints the R0..RK table (also in WORK/summary.md)."""
     from ..selftrain import selftrain as run
 
@@ -48,6 +51,7 @@ def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, w
               detector_options=options, workers=workers, executor=executor,
               ray_address=ray_address, protocol=protocol,
               filter_options={**({} if min_score is None else {"min_score": min_score}),
+                              **({} if min_score_small is None else {"min_score_small": min_score_small}),
                               **({"fov": False} if no_fov else {})} or None,
               train_scenes=train_scenes)
     done = [r["round"] for r in res["rounds"] if r["skipped"]]

@@ -27,7 +27,7 @@ from ..io_utils import write_bytes, write_json
 from ..kitti import read_labels
 from .base import rotated_nms, write_prediction_dir
 from . import bev_refine
-from .bev_data import Grid, aug_matrix, augment, bev_features, decode, fov_mask, make_targets
+from .bev_data import HEADINGS, Grid, aug_matrix, augment, bev_features, decode, fov_mask, make_targets, size_group
 
 CHECKPOINT_FORMAT = "modest-bench-bev"
 CHECKPOINT_VERSION = 1
@@ -130,6 +130,11 @@ class BEVDetector:
     reg_radius : int
         Head cells around each box's centre cell that also learn its box (0: the centre
         cell only; :func:`~.bev_data.make_targets`).
+    heading : str
+        ``axis`` (default): the head learns each box's yaw modulo pi, the direction of its
+        length, which is all its footprint and every AP depend on; ``signed``: the yaw with
+        its front, which seeds do not know (:func:`~.bev_data.make_targets`). A checkpoint
+        decodes as it was trained (older ones: ``signed``).
     refine, refine_frames : bool, int
         The second stage (:mod:`.bev_refine`): each box's bottom and top refitted from the
         points in and around it, by a ridge regression fitted after training on the
@@ -137,6 +142,12 @@ class BEVDetector:
     refine_on_ground : bool
         The second stage puts each box's bottom on the ground under it (the fitted top
         stays); False: the fitted bottom (:func:`~.bev_refine.refine`).
+    refine_extents : bool
+        The second stage also refits each box's length and width from its proposal's and
+        its inner returns' extent along its axes, one ridge fit per footprint group
+        (:func:`~.bev_refine.fit_extents`), fitted like its ends. The network's sizes run
+        larger than its labels' near the car (0.04-0.3 m, every round), and in self-training
+        those errors compound; the fit calibrates them against the labels every round.
     device : str
         ``auto`` (CUDA when torch sees one, else CPU), ``cpu`` or ``cuda``. CPU runs are
         bit-reproducible; CUDA runs are seeded but may differ in the last bits.
@@ -145,12 +156,16 @@ class BEVDetector:
     """
 
     name = "bev"
-    #: predictions below this score do not become pseudo-labels in self-training. Measured on
-    #: the demo world from one R0 (pseudo-label P/R at BEV IoU 0.25, 0-80 m; AP_BEV@0.25 of R3):
-    #: at 0.2 precision decays round after round (79 -> 63 %, AP 40.8 -> 39.8); at 0.4 the labels
-    #: become too few (recall 20 -> 13 %, AP 44.7); at 0.3 both rise every round (84/27 ->
-    #: 92/36 %) and AP goes 40.8 -> 45.2 -> 48.6 -> 48.3.
-    pseudo_label_min_score = 0.3
+    #: predictions below this score do not become pseudo-labels in self-training, and for
+    #: footprints under 1.5 m^2 (the second heatmap, normalised by its own peaks, so its scores
+    #: run lower) below the second. Measured on the demo world from one R0 (AP_BEV / AP_3D
+    #: @ 0.25 and @ 0.5 at R3; labels: pseudo-label precision / recall at BEV IoU 0.25 in R1):
+    #: 0.3 for both: 38.0 / 33.5 and 11.6 / 8.4, labels 59.8 / 40.3, and more of the labels'
+    #: far false positives every round (50-80 m precision 48 -> 36 % by R3); 0.4 for both:
+    #: 40.0 / 35.9 and 15.5 / 12.8, labels 74.2 / 29.7, but cyclists' max recall 54 -> 39 %
+    #: (small labels 284 -> 22).
+    pseudo_label_min_score = 0.4
+    pseudo_label_min_score_small = 0.3
 
     def __init__(self, epochs: int = 8, batch_size: int = 4, lr: float = 3e-3, weight_decay: float = 1e-4,
                  cell: float = 0.5, stride: int = 2, x_range=(0.0, 84.0), y_range=(-48.0, 48.0),
@@ -158,7 +173,9 @@ class BEVDetector:
                  augment: bool = True, rot_range: float = math.pi / 12, scale_range=(0.95, 1.05),
                  score_threshold: float = 0.05, nms_iou: float = 0.1, max_objects: int = 100,
                  fov_filter: bool = True, min_radius: int = 1, reg_radius: int = 1, small_area: float = 1.5,
+                 heading: str = "axis",
                  refine: bool = True, refine_frames: int = 120, refine_on_ground: bool = True,
+                 refine_extents: bool = True,
                  device: str = "auto", progress: bool = True):
         check_param("epochs", epochs, isinstance(epochs, int) and epochs >= 1, "an int >= 1", OWNER)
         check_param("batch_size", batch_size, isinstance(batch_size, int) and batch_size >= 1, "an int >= 1", OWNER)
@@ -194,11 +211,13 @@ class BEVDetector:
         check_param("small_area", small_area, isinstance(small_area, (int, float)) and 0 <= small_area <= 20,
                     "a float in [0, 20] (m^2; 0: one heatmap)", OWNER)
         self.reg_radius, self.small_area = reg_radius, float(small_area)
+        check_param("heading", heading, heading in HEADINGS, " or ".join(HEADINGS), OWNER)
+        self.heading = heading
         self.device = device
         check_param("refine_frames", refine_frames, isinstance(refine_frames, int) and refine_frames >= 1,
                     "an int >= 1", OWNER)
         self.refine, self.refine_frames = bool(refine), refine_frames
-        self.refine_on_ground = bool(refine_on_ground)
+        self.refine_on_ground, self.refine_extents = bool(refine_on_ground), bool(refine_extents)
 
     @property
     def heads(self) -> int:
@@ -214,8 +233,9 @@ class BEVDetector:
                 "scale_range": list(self.scale_range), "score_threshold": self.score_threshold,
                 "nms_iou": self.nms_iou, "max_objects": self.max_objects, "fov_filter": self.fov_filter,
                 "min_radius": self.min_radius, "reg_radius": self.reg_radius, "small_area": self.small_area,
+                "heading": self.heading,
                 "refine": self.refine, "refine_frames": self.refine_frames,
-                "refine_on_ground": self.refine_on_ground}
+                "refine_on_ground": self.refine_on_ground, "refine_extents": self.refine_extents}
 
     # ------------------------------------------------------------------ data
     def _load_frame(self, ds: Dataset, fid: str, labels_dir: Path | None):
@@ -250,7 +270,7 @@ class BEVDetector:
             pts, boxes = augment(pts, boxes, flip, angle, scale)
             mat = aug_matrix(flip, angle, scale)
         feats = bev_features(pts, g)
-        heat, reg, mask = make_targets(boxes, g, self.min_radius, self.reg_radius, self.small_area)
+        heat, reg, mask = make_targets(boxes, g, self.min_radius, self.reg_radius, self.small_area, self.heading)
         if self.fov_filter:
             weight = fov_mask(g, fr["calib"], fr["image_size"], mat, scale)
             # a labelled centre always counts, even at the margin of the view
@@ -326,9 +346,11 @@ class BEVDetector:
             if not all(math.isfinite(v) for v in log):
                 from ..errors import WorkError
                 raise WorkError(f"bev training diverged (loss {log}); lower --lr")
-            refine_coef, n_fit = self._fit_refine(torch, model, samples, device) if self.refine else (None, 0)
+            refine_coef, refine_bev, n_fit = (self._fit_refine(torch, model, samples, device) if self.refine
+                                              else (None, None, 0))
         ckpt = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "grid": self.grid.to_dict(),
-                "widths": list(self.widths), "heads": self.heads, "state_dict": state, "refine": refine_coef,
+                "widths": list(self.widths), "heads": self.heads, "heading": self.heading, "state_dict": state, "refine": refine_coef,
+                "refine_bev": refine_bev,
                 "train": {"seed": int(seed), "frames": len(samples), "boxes": int(n_boxes), "refine_fit": int(n_fit),
                           "split": split, "config": json.dumps(self.config(), sort_keys=True)}}
         path = workdir / "bev.pt"
@@ -339,14 +361,14 @@ class BEVDetector:
         write_bytes(path, buf.getvalue())
         write_json(workdir / "train_log.json", {"seed": int(seed), "frames": len(samples), "boxes": int(n_boxes),
                                                  "epoch_loss": log, "refine_fit": int(n_fit),
-                                                 "refine": refine_coef})
+                                                 "refine": refine_coef, "refine_bev": refine_bev})
         return path
 
-    def _infer(self, torch, model, frames, device, grid):
+    def _infer(self, torch, model, frames, device, grid, heading=None):
         """Yield ``(frame, lidar boxes, scores)`` of the first stage (decode, view, NMS)."""
         from .bev_model import peaks
 
-        det = _with_grid(self, grid)
+        det = _with_grid(self, grid, heading or self.heading)
         model.eval()
         with torch.no_grad():
             for k in range(0, len(frames), self.batch_size):
@@ -363,7 +385,7 @@ class BEVDetector:
         """The second stage's ridge fit: the trained network's proposals on (up to
         :attr:`refine_frames` evenly spaced) training frames, matched to their labels."""
         step = max(1, math.ceil(len(samples) / self.refine_frames))
-        feats, targets = [], []
+        feats, targets, ext, ext_targets, groups = [], [], [], [], []
         for fr, boxes, _ in self._infer(torch, model, samples[::step], device, self.grid):
             if not len(boxes) or not len(fr["boxes"]):
                 continue
@@ -374,10 +396,26 @@ class BEVDetector:
             lab = fr["boxes"][m[ok]]
             feats.append(f[ok])
             targets.append(np.column_stack([lab[:, 2] - lab[:, 5] / 2, lab[:, 2] + lab[:, 5] / 2]) - ground[ok, None])
+            if self.refine_extents:
+                # a proposal says how long and wide its box is along its own axes when its
+                # heading is its label's or a quarter turn from it (within 30 degrees: a
+                # seed of a car seen from behind runs across it); the label's sides are
+                # then taken along the proposal's axes. Between the two, it says where the
+                # box is, not its size.
+                turn = np.abs(np.sin(lab[:, 6] - boxes[ok, 6]))
+                same = (turn < 0.5) | (turn > math.sqrt(0.75))
+                ext.append(bev_refine.box_extents(pf, boxes[ok][same], ground[ok][same]))
+                ext_targets.append(np.where((turn > math.sqrt(0.5))[same, None], lab[same][:, [4, 3]],
+                                            lab[same][:, [3, 4]]))
+                groups.append(size_group(boxes[ok][same], self.small_area))
         if not feats:
-            return None, 0
+            return None, None, 0
         x, y = np.concatenate(feats), np.concatenate(targets)
-        return bev_refine.fit(x, y), len(x)
+        coef_bev = None
+        if ext:
+            e, t, g = np.concatenate(ext), np.concatenate(ext_targets), np.concatenate(groups)
+            coef_bev = bev_refine.fit_extents(e, t, g)
+        return bev_refine.fit(x, y), coef_bev, len(x)
 
     # ------------------------------------------------------------------ predict
     def predict(self, data, split: str, checkpoint, out_dir) -> Path:
@@ -399,14 +437,20 @@ class BEVDetector:
                 raise ContractError(f"checkpoint does not fit the bev network: {e}", checkpoint) from None
             model.to(device)
             coef = ck.get("refine") if self.refine else None
+            coef_bev = ck.get("refine_bev") if self.refine and self.refine_extents else None
             loaded = (self._load_frame(ds, fid, None) for fid in frames)
             bar = tqdm(total=len(frames), desc="bev: predict", unit="frame", leave=False, disable=not self.progress)
             for k in range(0, len(frames), self.batch_size):
                 batch = [next(loaded) for _ in frames[k:k + self.batch_size]]
-                for fr, boxes, scores in self._infer(torch, model, batch, device, grid):
+                for fr, boxes, scores in self._infer(torch, model, batch, device, grid, ck.get("heading", "signed")):
                     if coef is not None and len(boxes):
-                        ground, f = bev_refine.box_features(bev_refine.PointFrame(fr["points"]), boxes)
+                        pf = bev_refine.PointFrame(fr["points"])
+                        ground, f = bev_refine.box_features(pf, boxes)
                         boxes = bev_refine.refine(boxes, ground, f, coef, self.refine_on_ground)
+                        if coef_bev is not None:
+                            ext = bev_refine.box_extents(pf, boxes, ground)
+                            boxes = bev_refine.refine_extents(boxes, ground, ext, coef_bev,
+                                                              size_group(boxes, self.small_area))
                     preds[fr["id"]] = self._frame_labels(fr, boxes, scores)
                 bar.update(len(batch))
             bar.close()
@@ -414,7 +458,7 @@ class BEVDetector:
 
     def _frame_boxes(self, fr, heat, reg, pk):
         """First-stage boxes of one frame: peaks decoded, kept in the camera's view, NMS."""
-        boxes, scores = decode(heat, reg, pk, self.grid, self.score_threshold, self.max_objects)
+        boxes, scores = decode(heat, reg, pk, self.grid, self.score_threshold, self.max_objects, self.heading)
         if self.fov_filter and fr["image_size"] is not None and len(boxes):
             keep = in_camera_fov(boxes, fr["calib"], fr["image_size"])
             boxes, scores = boxes[keep], scores[keep]
@@ -431,11 +475,12 @@ class BEVDetector:
         return labels
 
 
-def _with_grid(det: BEVDetector, grid: Grid) -> BEVDetector:
-    """A shallow copy of ``det`` using the checkpoint's grid (decoding must match training)."""
+def _with_grid(det: BEVDetector, grid: Grid, heading: str) -> BEVDetector:
+    """A shallow copy of ``det`` using the checkpoint's grid and heading (decoding must match
+    training)."""
     out = object.__new__(BEVDetector)
     out.__dict__.update(det.__dict__)
-    out.grid = grid
+    out.grid, out.heading = grid, heading
     return out
 
 

@@ -18,7 +18,11 @@ from ..errors import check_param
 from ..kitti import Calib
 
 #: regression channels of the head, in order
+#: (with axis headings, the last two are the sine and cosine of twice the yaw)
 REG_NAMES = ("dx", "dy", "z", "log_l", "log_w", "log_h", "sin_yaw", "cos_yaw")
+#: how the head encodes a box's yaw: ``axis`` as the direction of its length (yaw modulo
+#: pi, regressed as twice the angle), ``signed`` with its front (the angle itself)
+HEADINGS = ("axis", "signed")
 
 
 @dataclass(frozen=True)
@@ -139,8 +143,14 @@ def size_group(boxes: np.ndarray, small_area: float) -> np.ndarray:
     return ((boxes[:, 3] * boxes[:, 4]) < small_area).astype(np.int64)
 
 
+def yaw_code(yaw: float, heading: str) -> tuple:
+    """The head's two yaw channels for one box (see :data:`HEADINGS`)."""
+    a = 2.0 * yaw if heading == "axis" else yaw
+    return math.sin(a), math.cos(a)
+
+
 def make_targets(boxes: np.ndarray, grid: Grid, min_radius: int = 1, reg_radius: int = 0,
-                 small_area: float = 0.0):
+                 small_area: float = 0.0, heading: str = "axis"):
     """CenterPoint targets for one frame.
 
     Parameters
@@ -156,6 +166,13 @@ def make_targets(boxes: np.ndarray, grid: Grid, min_radius: int = 1, reg_radius:
         cell, weighted by the heatmap's Gaussian there. The peak the decoder picks is often
         a neighbour of the centre cell (a car spans four head cells); trained only at the
         centre, the network's offsets and sizes are untrained there and come out short.
+    heading : str
+        ``axis`` (yaw modulo pi) or ``signed`` (:data:`HEADINGS`). A box's footprint is the
+        same turned half a turn, and neither a fitted seed nor a scan seen from one side says
+        which end is the front: regressing the signed angle's sine and cosine against labels
+        that flip at random averages them towards zero, and the decoded heading turns at
+        random (on the demo world, 36 % of R0's test boxes on vehicles were more than 30
+        degrees off their GT heading with signed yaws, 13 % with axis ones).
 
     Returns
     -------
@@ -189,7 +206,7 @@ def make_targets(boxes: np.ndarray, grid: Grid, min_radius: int = 1, reg_radius:
         dj = np.arange(j0, j1)[None, :] - j
         g = np.exp(-(di * di + dj * dj) / (2 * sigma * sigma)).astype(np.float32)
         np.maximum(heat[i0:i1, j0:j1], g, out=heat[i0:i1, j0:j1])
-        rest = (b[2], math.log(b[3]), math.log(b[4]), math.log(b[5]), math.sin(b[6]), math.cos(b[6]))
+        rest = (b[2], math.log(b[3]), math.log(b[4]), math.log(b[5]), *yaw_code(b[6], heading))
         for a in range(max(0, i - reg_radius), min(hx, i + reg_radius + 1)):
             for c in range(max(0, j - reg_radius), min(hy, j + reg_radius + 1)):
                 if (a, c) == (i, j) or mask[a, c] >= 1.0:
@@ -205,7 +222,7 @@ def make_targets(boxes: np.ndarray, grid: Grid, min_radius: int = 1, reg_radius:
 
 
 def decode(heat: np.ndarray, reg: np.ndarray, peaks: np.ndarray, grid: Grid,
-           score_threshold: float, max_objects: int):
+           score_threshold: float, max_objects: int, heading: str = "axis"):
     """Boxes from the head's outputs at its peak cells.
 
     Parameters
@@ -213,6 +230,9 @@ def decode(heat: np.ndarray, reg: np.ndarray, peaks: np.ndarray, grid: Grid,
     heat : ndarray (hx, hy) or (G, hx, hy), scores in [0, 1] (one map per size group)
     reg : ndarray (8, hx, hy), :data:`REG_NAMES`
     peaks : ndarray shaped like ``heat``, bool, local maxima of ``heat``
+    heading : str
+        How the yaw channels were trained (:func:`make_targets`); ``axis`` yaws lie in
+        (-pi/2, pi/2].
 
     Returns
     -------
@@ -235,7 +255,8 @@ def decode(heat: np.ndarray, reg: np.ndarray, peaks: np.ndarray, grid: Grid,
     # an array's memory alignment, which would make two identical runs write different files.
     logd = np.clip(r[3:6], math.log(0.05), math.log(30.0))
     dims = np.array([[math.exp(v) for v in row] for row in logd]).reshape(3, -1)
-    yaw = np.array([math.atan2(s_, c_) for s_, c_ in zip(r[6], r[7])], np.float64)
+    half = 0.5 if heading == "axis" else 1.0
+    yaw = np.array([half * math.atan2(s_, c_) for s_, c_ in zip(r[6], r[7])], np.float64)
     boxes = np.column_stack([x, y, r[2], dims[0], dims[1], dims[2], yaw])
     return boxes, s.astype(np.float64)
 

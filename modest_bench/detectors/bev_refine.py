@@ -47,6 +47,8 @@ MIN_FIT = 20
 #: feature names, in order (documented in :func:`box_features`)
 FEATURES = ("one", "pred_bottom", "pred_top", "has_points", "points_bottom", "points_top", "log_points",
             "range")
+#: features of one box axis for its extent fit (:func:`box_extents`)
+EXTENT_FEATURES = ("one", "pred_size", "points_extent")
 
 
 class PointFrame:
@@ -117,18 +119,24 @@ class PointFrame:
 
     def inner_z(self, box, ground: float) -> np.ndarray:
         """z of the returns inside ``box``'s footprint (plus a margin), in the band above ``ground``."""
+        return self.inner(box, ground)[2]
+
+    def inner(self, box, ground: float):
+        """``(u, v, z)`` of the returns inside ``box``'s footprint (plus a margin), in the
+        band above ``ground``: u along the box's heading and v across it, from its centre."""
+        empty = (np.zeros(0), np.zeros(0), np.zeros(0))
         if self.tree is None:
-            return np.zeros(0)
+            return empty
         idx = self.tree.query_ball_point(box[:2], 0.5 * math.hypot(box[3], box[4]) + INNER_MARGIN)
         if not idx:
-            return np.zeros(0)
+            return empty
         p = self.points[np.sort(np.asarray(idx, np.int64))]
         c, s = math.cos(box[6]), math.sin(box[6])
         dx, dy = p[:, 0] - box[0], p[:, 1] - box[1]
         u, v = dx * c + dy * s, -dx * s + dy * c
         ok = ((np.abs(u) <= box[3] / 2 + INNER_MARGIN) & (np.abs(v) <= box[4] / 2 + INNER_MARGIN)
               & (p[:, 2] >= ground + INNER_BAND[0]) & (p[:, 2] <= ground + INNER_BAND[1]))
-        return p[ok, 2]
+        return u[ok], v[ok], p[ok, 2]
 
 
 def box_features(frame: PointFrame, boxes: np.ndarray):
@@ -157,10 +165,68 @@ def box_features(frame: PointFrame, boxes: np.ndarray):
     return ground, feats
 
 
-def fit(features: np.ndarray, targets: np.ndarray) -> list | None:
-    """Ridge fits of (bottom, top) above the ground; ``None`` when too few samples.
+def box_extents(frame: PointFrame, boxes: np.ndarray, ground: np.ndarray) -> np.ndarray:
+    """Per box and axis (length, width), the features of :data:`EXTENT_FEATURES`: the
+    proposal's own size on that axis and the extent of its inner returns along it (the
+    proposal's size where it holds fewer than two).
 
-    ``features`` (M, F), ``targets`` (M, 2). The intercept is not penalised. Returns two
+    Three features, not the second stage's eight: on a few hundred matched proposals more of
+    them (counts, range) fit the training frames' noise (on the tests' small scene, a
+    six-feature fit doubled the size error on the test frames).
+
+    Returns ``(K, 2, 3)``; rows of boxes without ground are zero.
+    """
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    out = np.zeros((len(boxes), 2, len(EXTENT_FEATURES)))
+    for k, b in enumerate(boxes):
+        if not math.isfinite(ground[k]):
+            continue
+        u, v, _ = frame.inner(b, ground[k])
+        has = len(u) > 1
+        out[k, 0] = (1.0, b[3], (u.max() - u.min()) if has else b[3])
+        out[k, 1] = (1.0, b[4], (v.max() - v.min()) if has else b[4])
+    return out
+
+
+def fit_extents(extents: np.ndarray, sizes: np.ndarray, groups: np.ndarray) -> list:
+    """Per footprint group (:func:`~.bev_data.size_group`: 0 large, 1 small, so the cars'
+    intercept does not widen the cyclists), ridge fits of (length, width) from
+    :func:`box_extents`; ``None`` for a group with too few samples (its proposals keep
+    their size)."""
+    out = []
+    for g in (0, 1):
+        k = groups == g
+        fits = [fit(extents[k, a], sizes[k, a:a + 1]) for a in (0, 1)]
+        out.append(None if any(c is None for c in fits) else [fits[0][0], fits[1][0]])
+    return out
+
+
+def refine_extents(boxes: np.ndarray, ground: np.ndarray, extents: np.ndarray, coef, groups=None) -> np.ndarray:
+    """Boxes with length and width from the fitted extents (centre and heading kept);
+    unchanged where a box's group has no fit or it has no ground. Sizes stay >= 0.2 m.
+
+    ``coef``: :func:`fit_extents`' list, one entry per group (``groups``: each box's, all 0
+    when omitted), or None.
+    """
+    out = np.array(boxes, np.float64).reshape(-1, 7)
+    if coef is None or not len(out):
+        return out
+    groups = np.zeros(len(out), np.int64) if groups is None else np.asarray(groups)
+    for g, w in enumerate(coef):
+        if w is None:
+            continue
+        ok = np.isfinite(ground) & (groups == g)
+        w = np.asarray(w, np.float64)
+        out[ok, 3] = np.maximum(extents[ok, 0] @ w[0], 0.2)
+        out[ok, 4] = np.maximum(extents[ok, 1] @ w[1], 0.2)
+    return out
+
+
+def fit(features: np.ndarray, targets: np.ndarray) -> list | None:
+    """Ridge fits of each target column (e.g. bottom and top above the ground); ``None``
+    when too few samples.
+
+    ``features`` (M, F), ``targets`` (M, T). The intercept is not penalised. Returns T
     lists of F coefficients (plain floats, so they live in a weights-only checkpoint).
     """
     x, y = np.asarray(features, np.float64), np.asarray(targets, np.float64)
@@ -170,7 +236,7 @@ def fit(features: np.ndarray, targets: np.ndarray) -> list | None:
     pen[0] = 0.0
     a = x.T @ x + np.diag(pen)
     coef = np.linalg.solve(a, x.T @ y)
-    return [[float(v) for v in coef[:, 0]], [float(v) for v in coef[:, 1]]]
+    return [[float(v) for v in coef[:, t]] for t in range(coef.shape[1])]
 
 
 def refine(boxes: np.ndarray, ground: np.ndarray, features: np.ndarray, coef, on_ground: bool = True) -> np.ndarray:
