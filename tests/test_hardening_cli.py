@@ -253,8 +253,7 @@ def _wait(pred, timeout):
 
 def test_kill_9_leaves_no_workers_and_the_next_run_no_temp(tmp_path):
     out = tmp_path / "raw"
-    # the demo world takes tens of seconds: the tiny one can finish before the signal lands
-    proc = subprocess.Popen([*CLI, "synth", "--preset", "demo", "--out", str(out), "--workers", "2", "--quiet"],
+    proc = subprocess.Popen([*CLI, "synth", "--preset", "tiny", "--out", str(out), "--workers", "2", "--quiet"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         workers = _wait(lambda: len(_children(proc.pid)) >= 2 and _children(proc.pid), 120)
@@ -282,8 +281,7 @@ def test_kill_9_leaves_no_workers_and_the_next_run_no_temp(tmp_path):
 
 def test_ctrl_c_is_exit_130_and_leaves_nothing(tmp_path):
     out = tmp_path / "raw"
-    # the demo world takes tens of seconds: the tiny one can finish before the signal lands
-    proc = subprocess.Popen([*CLI, "synth", "--preset", "demo", "--out", str(out), "--workers", "1", "--quiet"],
+    proc = subprocess.Popen([*CLI, "synth", "--preset", "tiny", "--out", str(out), "--workers", "1", "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert _wait(lambda: list(tmp_path.glob(".raw.*")), 120)
     time.sleep(1.0)
