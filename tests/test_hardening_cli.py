@@ -281,8 +281,12 @@ def test_kill_9_leaves_no_workers_and_the_next_run_no_temp(tmp_path):
 
 def test_ctrl_c_is_exit_130_and_leaves_nothing(tmp_path):
     out = tmp_path / "raw"
+    # a non-interactive shell's background job inherits SIGINT ignored, and Python then
+    # installs no handler for it: the child gets the default back, as a terminal's
+    # foreground process has it, so the test does not depend on how pytest was started
     proc = subprocess.Popen([*CLI, "synth", "--preset", "tiny", "--out", str(out), "--workers", "1", "--quiet"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert _wait(lambda: list(tmp_path.glob(".raw.*")), 120)
     time.sleep(1.0)
     proc.send_signal(signal.SIGINT)
