@@ -81,7 +81,7 @@ def test_refine_puts_a_drifted_box_back_on_the_ground():
     drifted = box.copy()
     drifted[2] += 0.4  # floats 0.4 m up and is 0.5 m too short
     drifted[5] -= 0.5
-    ground, f = br.box_features(pf, drifted[None])
+    ground, f, _ = br.box_features(pf, drifted[None])
     # a law "bottom on the ground, top at the highest return": what fitted seed boxes obey
     coef = [[0.0] * len(br.FEATURES), [0.0] * len(br.FEATURES)]
     coef[1][br.FEATURES.index("points_top")] = 1.0
@@ -107,8 +107,7 @@ def test_extents_measure_the_returns_along_the_box_axes():
     grown = box.copy()
     grown[3] += 0.25  # 4.25 x 2.0 proposal around a 4.0 x 1.8 car, its heading kept
     grown[4] += 0.2
-    ground, _ = br.box_features(pf, grown[None])
-    ext = br.box_extents(pf, grown[None], ground)
+    ground, _, ext = br.box_features(pf, grown[None])
     # brute force: the car's returns above the ground band, in the car's own frame
     u, v, z = pf.inner(grown, ground[0])
     c, s = math.cos(box[6]), math.sin(box[6])

@@ -349,8 +349,8 @@ class BEVDetector:
             refine_coef, refine_bev, n_fit = (self._fit_refine(torch, model, samples, device) if self.refine
                                               else (None, None, 0))
         ckpt = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "grid": self.grid.to_dict(),
-                "widths": list(self.widths), "heads": self.heads, "heading": self.heading, "state_dict": state, "refine": refine_coef,
-                "refine_bev": refine_bev,
+                "widths": list(self.widths), "heads": self.heads, "heading": self.heading, "state_dict": state,
+                "refine": refine_coef, "refine_bev": refine_bev,
                 "train": {"seed": int(seed), "frames": len(samples), "boxes": int(n_boxes), "refine_fit": int(n_fit),
                           "split": split, "config": json.dumps(self.config(), sort_keys=True)}}
         path = workdir / "bev.pt"
@@ -390,7 +390,7 @@ class BEVDetector:
             if not len(boxes) or not len(fr["boxes"]):
                 continue
             pf = bev_refine.PointFrame(fr["points"])
-            ground, f = bev_refine.box_features(pf, boxes)
+            ground, f, e = bev_refine.box_features(pf, boxes)
             m = bev_refine.match(boxes, fr["boxes"])
             ok = (m >= 0) & np.isfinite(ground)
             lab = fr["boxes"][m[ok]]
@@ -398,13 +398,13 @@ class BEVDetector:
             targets.append(np.column_stack([lab[:, 2] - lab[:, 5] / 2, lab[:, 2] + lab[:, 5] / 2]) - ground[ok, None])
             if self.refine_extents:
                 # a proposal says how long and wide its box is along its own axes when its
-                # heading is its label's or a quarter turn from it (within 30 degrees: a
-                # seed of a car seen from behind runs across it); the label's sides are
-                # then taken along the proposal's axes. Between the two, it says where the
-                # box is, not its size.
+                # heading is its label's or a quarter turn from it (within 30 degrees; the
+                # label's sides are then taken along the proposal's axes). Between the two it
+                # says where the box is, not its size: a weak network's proposals 40-60
+                # degrees off taught the tests' cars widths of 3 m.
                 turn = np.abs(np.sin(lab[:, 6] - boxes[ok, 6]))
                 same = (turn < 0.5) | (turn > math.sqrt(0.75))
-                ext.append(bev_refine.box_extents(pf, boxes[ok][same], ground[ok][same]))
+                ext.append(e[ok][same])
                 ext_targets.append(np.where((turn > math.sqrt(0.5))[same, None], lab[same][:, [4, 3]],
                                             lab[same][:, [3, 4]]))
                 groups.append(size_group(boxes[ok][same], self.small_area))
@@ -445,10 +445,10 @@ class BEVDetector:
                 for fr, boxes, scores in self._infer(torch, model, batch, device, grid, ck.get("heading", "signed")):
                     if coef is not None and len(boxes):
                         pf = bev_refine.PointFrame(fr["points"])
-                        ground, f = bev_refine.box_features(pf, boxes)
+                        # the refit of the ends keeps each footprint, so the extents stand
+                        ground, f, ext = bev_refine.box_features(pf, boxes)
                         boxes = bev_refine.refine(boxes, ground, f, coef, self.refine_on_ground)
                         if coef_bev is not None:
-                            ext = bev_refine.box_extents(pf, boxes, ground)
                             boxes = bev_refine.refine_extents(boxes, ground, ext, coef_bev,
                                                               size_group(boxes, self.small_area))
                     preds[fr["id"]] = self._frame_labels(fr, boxes, scores)

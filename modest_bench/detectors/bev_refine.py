@@ -47,7 +47,7 @@ MIN_FIT = 20
 #: feature names, in order (documented in :func:`box_features`)
 FEATURES = ("one", "pred_bottom", "pred_top", "has_points", "points_bottom", "points_top", "log_points",
             "range")
-#: features of one box axis for its extent fit (:func:`box_extents`)
+#: features of one box axis for its extent fit (:func:`box_features`)
 EXTENT_FEATURES = ("one", "pred_size", "points_extent")
 
 
@@ -140,58 +140,44 @@ class PointFrame:
 
 
 def box_features(frame: PointFrame, boxes: np.ndarray):
-    """Per box: the ground under it and the features of :data:`FEATURES`, all heights
+    """Per box: the ground under it, the features of :data:`FEATURES` and, per axis (length,
+    width), those of :data:`EXTENT_FEATURES`, from one look at its inner returns. Heights are
     relative to that ground (so a hill or a sensor mounted higher changes nothing).
 
     ``pred_bottom``/``pred_top``: the proposal's own ends; ``points_bottom``/``points_top``:
     lowest/highest inner return (the proposal's ends where there is none, with
     ``has_points`` 0); ``log_points``: log1p of their count; ``range``: BEV distance / 50 m.
+    ``pred_size``: the proposal's size on the axis; ``points_extent``: the extent of its
+    inner returns along it (the proposal's size where it holds fewer than two). The extent
+    fit takes these two, not counts or range: they are what say how long a box is.
 
-    Returns ``(ground (K,), features (K, F))``; a box without ground near it gets NaN ground.
+    Returns ``(ground (K,), features (K, F), extents (K, 2, 3))``; a box without ground
+    near it gets NaN ground and zero rows.
     """
     boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
     ground = np.full(len(boxes), np.nan)
     feats = np.zeros((len(boxes), len(FEATURES)))
+    extents = np.zeros((len(boxes), 2, len(EXTENT_FEATURES)))
     for k, b in enumerate(boxes):
         g = frame.ground(b)
         ground[k] = g
         if not math.isfinite(g):
             continue
         bottom, top = b[2] - b[5] / 2 - g, b[2] + b[5] / 2 - g
-        z = frame.inner_z(b, g)
+        u, v, z = frame.inner(b, g)
         has = len(z) > 0
         feats[k] = (1.0, bottom, top, float(has), (z.min() - g) if has else bottom, (z.max() - g) if has else top,
                     math.log1p(len(z)), math.hypot(b[0], b[1]) / 50.0)
-    return ground, feats
-
-
-def box_extents(frame: PointFrame, boxes: np.ndarray, ground: np.ndarray) -> np.ndarray:
-    """Per box and axis (length, width), the features of :data:`EXTENT_FEATURES`: the
-    proposal's own size on that axis and the extent of its inner returns along it (the
-    proposal's size where it holds fewer than two).
-
-    Three features, not the second stage's eight: on a few hundred matched proposals more of
-    them (counts, range) fit the training frames' noise (on the tests' small scene, a
-    six-feature fit doubled the size error on the test frames).
-
-    Returns ``(K, 2, 3)``; rows of boxes without ground are zero.
-    """
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
-    out = np.zeros((len(boxes), 2, len(EXTENT_FEATURES)))
-    for k, b in enumerate(boxes):
-        if not math.isfinite(ground[k]):
-            continue
-        u, v, _ = frame.inner(b, ground[k])
-        has = len(u) > 1
-        out[k, 0] = (1.0, b[3], (u.max() - u.min()) if has else b[3])
-        out[k, 1] = (1.0, b[4], (v.max() - v.min()) if has else b[4])
-    return out
+        spread = len(u) > 1
+        extents[k, 0] = (1.0, b[3], (u.max() - u.min()) if spread else b[3])
+        extents[k, 1] = (1.0, b[4], (v.max() - v.min()) if spread else b[4])
+    return ground, feats, extents
 
 
 def fit_extents(extents: np.ndarray, sizes: np.ndarray, groups: np.ndarray) -> list:
     """Per footprint group (:func:`~.bev_data.size_group`: 0 large, 1 small, so the cars'
-    intercept does not widen the cyclists), ridge fits of (length, width) from
-    :func:`box_extents`; ``None`` for a group with too few samples (its proposals keep
+    intercept does not widen the cyclists), ridge fits of (length, width) from the extents
+    of :func:`box_features`; ``None`` for a group with too few samples (its proposals keep
     their size)."""
     out = []
     for g in (0, 1):
