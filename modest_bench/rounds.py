@@ -103,7 +103,17 @@ class PseudoLabels:
     min_score: float = 0.0
     fov: bool = True
     min_score_small: float | None = None
+    #: from the round after it, every quota cell (depth band x footprint group) keeps at
+    #: least as many labels as this round's labels had there, per frame (0: the seeds);
+    #: None: the floors alone decide
+    quota_round: int | None = None
+    quota_min_score: float = 0.1
     kind = "pseudo-labels"
+
+    def __post_init__(self):
+        q = self.quota_round
+        if q is not None and (isinstance(q, bool) or not isinstance(q, int) or q < 0):
+            raise ConfigError(f"pseudo-label quota_round must be None or an int >= 0. Got {q!r} instead.")
 
     @property
     def needs_pp(self) -> bool:
@@ -122,14 +132,24 @@ class PseudoLabels:
         return {"kind": self.kind, **dataclasses.asdict(self), "pred_train": prev_pred_train_hash}
 
     def make(self, ctx, r: int, out: Path, pred_dir: Path | None = None) -> None:
-        from .reference.pseudo_labels import filter_pseudo_labels
+        from .dataset import Dataset
+        from .reference.pseudo_labels import filter_pseudo_labels, label_quota
 
         pred = pred_dir if pred_dir is not None else RoundDir(ctx.work, r - 1).pred_train
+        quota = None
+        if self.quota_round is not None and r > self.quota_round:
+            src = RoundDir(ctx.work, self.quota_round).labels
+            n_src = len(list(src.glob("*.txt")))
+            if not n_src:
+                raise ContractError(f"the labels of R{self.quota_round} (the quota) are missing", src)
+            # R0 may have labelled fewer frames than the rounds self-train on (train_scenes)
+            quota = label_quota(src, scale=len(Dataset(ctx.data).split("train")) / n_src)
         filter_pseudo_labels(ctx.data, pred, out, split="train", use_pp=self.pp_filter,
                              percentile=self.percentile, gamma=self.gamma, nms_iou=self.nms_iou,
                              min_score=self.min_score, fov=self.fov, workers=ctx.workers, executor=ctx.executor,
                              ray_address=ctx.ray_address, overwrite=True, progress=ctx.progress,
-                             min_score_small=self.min_score_small)
+                             min_score_small=self.min_score_small, quota=quota,
+                             quota_min_score=self.quota_min_score)
 
 
 def label_source_from_config(cfg: dict):

@@ -47,11 +47,31 @@ from modest_bench.kitti import DYNAMIC, Labels, read_labels
 from .pp_score import load_pp_score, read_manifest
 
 __all__ = ["pseudo_label_keep_reference", "pseudo_label_keep", "filter_frame", "filter_pseudo_labels",
-           "run_pseudo_label_filter"]
+           "run_pseudo_label_filter", "quota_cells", "quota_band_names", "label_quota", "quota_floors"]
 
 #: footprint (m^2) under which ``min_score_small`` applies: people and bicycles, the boxes
 #: the ``bev`` detector puts on its second heatmap (its ``small_area``)
 SMALL_AREA = 1.5
+#: camera-depth bands (m) of the label quota: the evaluation's ranges, and what lies past them
+QUOTA_BANDS = (30.0, 50.0, 80.0)
+
+
+def quota_cells(labels: Labels) -> np.ndarray:
+    """Each box's quota cell, ``2 * band + small``: its camera-depth band (:data:`QUOTA_BANDS`,
+    0 nearest) and whether its footprint is under :data:`SMALL_AREA`."""
+    band = np.searchsorted(np.asarray(QUOTA_BANDS), labels.loc[:, 2], side="right")
+    small = labels.dims[:, 1] * labels.dims[:, 2] < SMALL_AREA
+    return 2 * band + small.astype(np.int64)
+
+
+#: number of quota cells
+N_CELLS = 2 * (len(QUOTA_BANDS) + 1)
+
+
+def quota_band_names() -> list[str]:
+    """``"0-30"``, ..., ``"80+"``: the bands of :data:`QUOTA_BANDS`, nearest first."""
+    edges = (0.0, *QUOTA_BANDS)
+    return [f"{lo:g}-{hi:g}" for lo, hi in zip(edges, edges[1:])] + [f"{edges[-1]:g}+"]
 
 
 # ----------------------------------------------------------------------------- decision
@@ -161,7 +181,7 @@ def pseudo_label_keep(points, boxes, pp=None, percentile: float = 20.0, gamma: f
 # ----------------------------------------------------------------------------- per frame
 def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.0, gamma: float = 0.7,
                  nms_iou: float = 0.1, min_score: float = 0.0, fast: bool = True, image_size=None,
-                 min_score_small: float | None = None):
+                 min_score_small: float | None = None, cell_floors=None):
     """Filter one frame's predictions.
 
     Parameters
@@ -177,6 +197,9 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
     min_score_small : float or None
         The score floor of boxes with a footprint under :data:`SMALL_AREA` (people,
         bicycles) instead of ``min_score`` (None: the same floor).
+    cell_floors : ndarray of shape (:data:`N_CELLS`,) or None
+        The score floor of each quota cell (:func:`quota_cells`), instead of ``min_score``
+        and ``min_score_small``.
 
     Returns
     -------
@@ -185,16 +208,29 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
     stats : dict
         ``boxes``, ``low_score``, ``empty_or_pp`` (dropped by 1-2), ``nms``, ``fov``, ``kept``.
     """
+    idx, stats = _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, min_score, fast,
+                             image_size, min_score_small, cell_floors)
+    if not len(labels):
+        return Labels.empty(), stats
+    return dataclasses.replace(labels.subset(idx), score=None).with_type(DYNAMIC), stats
+
+
+def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, min_score, fast, image_size,
+                min_score_small, cell_floors):
+    """:func:`filter_frame`'s decision: (sorted indices of the kept boxes, stats)."""
     n = len(labels)
     stats = {"boxes": n, "low_score": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
     if n == 0:
-        return Labels.empty(), stats
+        return np.zeros(0, np.int64), stats
     if labels.score is None:  # unscored boxes: no score cut, NMS keeps file order
         scores, alive = np.zeros(n), np.ones(n, bool)
     else:
-        floor = np.full(n, float(min_score))
-        if min_score_small is not None:
-            floor[labels.dims[:, 1] * labels.dims[:, 2] < SMALL_AREA] = min_score_small
+        if cell_floors is not None:
+            floor = np.asarray(cell_floors, np.float64)[quota_cells(labels)]
+        else:
+            floor = np.full(n, float(min_score))
+            if min_score_small is not None:
+                floor[labels.dims[:, 1] * labels.dims[:, 2] < SMALL_AREA] = min_score_small
         scores, alive = labels.score, labels.score >= floor
     stats["low_score"] = int((~alive).sum())
     boxes = labels_to_lidar(labels, calib)
@@ -211,14 +247,13 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
         stats["fov"] = int((~inside).sum())
         idx = idx[inside]
     stats["kept"] = len(idx)
-    out = dataclasses.replace(labels.subset(idx), score=None).with_type(DYNAMIC)
-    return out, stats
+    return idx, stats
 
 
 def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percentile: float,
                 gamma: float, nms_iou: float, min_score: float, fast: bool, fov: bool,
-                min_score_small: float | None, fid: str):
-    """Worker: (frame, label text, stats) of one frame."""
+                min_score_small: float | None, cell_floors: tuple | None, fid: str):
+    """Worker: (frame, label text, stats, (scores, quota cells) of the kept boxes or None)."""
     data = Dataset(root)
     labels = read_labels(Path(pred_dir) / f"{fid}.txt")
     pts = data.points(fid)
@@ -229,19 +264,56 @@ def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percen
     if use_pp and fid not in no_pp and len(labels):
         pp = load_pp_score(root, fid)
     image_size = data.image_size(fid) if fov else None
-    kept, stats = filter_frame(labels, pts, data.calib(fid), pp, percentile, gamma, nms_iou, min_score, fast,
-                               image_size, min_score_small)
+    idx, stats = _kept_index(labels, pts, data.calib(fid), pp, percentile, gamma, nms_iou, min_score, fast,
+                             image_size, min_score_small, cell_floors)
     stats["pp_filtered"] = pp is not None
-    return fid, "".join(line + "\n" for line in kept.to_lines()), stats
+    kept = dataclasses.replace(labels.subset(idx), score=None).with_type(DYNAMIC) if len(labels) else Labels.empty()
+    scored = None if labels.score is None else (labels.score[idx], quota_cells(labels.subset(idx)))
+    return fid, "".join(line + "\n" for line in kept.to_lines()), stats, scored
+
+
+def label_quota(label_dir, frames=None, scale: float = 1.0) -> np.ndarray:
+    """How many boxes a label folder holds in each quota cell (:func:`quota_cells`), times
+    ``scale`` (rounded): the counts :func:`run_pseudo_label_filter`'s ``quota`` keeps at least.
+
+    ``frames``: the frames to count (default: every ``ID.txt`` in the folder)."""
+    label_dir = Path(label_dir)
+    if not label_dir.is_dir():
+        raise ContractError("label folder is missing", label_dir)
+    paths = (sorted(label_dir.glob("*.txt")) if frames is None
+             else [label_dir / f"{f}.txt" for f in frames])
+    counts = np.zeros(N_CELLS, np.int64)
+    for path in paths:
+        labels = read_labels(path)
+        labels = labels.subset(labels.type != "DontCare")  # KITTI GT's unlabelled regions
+        if len(labels):
+            counts += np.bincount(quota_cells(labels), minlength=N_CELLS)
+    return np.rint(counts * float(scale)).astype(np.int64)
+
+
+def quota_floors(scores, cells, quota, floors, lowest: float) -> np.ndarray:
+    """The score floor of each cell that keeps at least ``quota[c]`` of the scored survivors
+    ``(scores, cells)``: the cell's own floor ``floors[c]``, lowered to its ``quota[c]``-th
+    best score when that is lower, and never below ``lowest``."""
+    out = np.asarray(floors, np.float64).copy()
+    scores, cells = np.asarray(scores, np.float64), np.asarray(cells, np.int64)
+    for c in range(N_CELLS):
+        if quota[c] <= 0:
+            continue
+        mine = np.sort(scores[cells == c])[::-1]
+        need = mine[quota[c] - 1] if len(mine) >= quota[c] else lowest
+        out[c] = max(min(out[c], need), lowest)
+    return out
 
 
 def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_pp: bool = True,
                             percentile: float = 20.0, gamma: float = 0.7, nms_iou: float = 0.1,
                             min_score: float = 0.0, workers: int | None = None, executor: str = "local",
                             ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
-                            progress: bool = True, fov: bool = True, min_score_small: float | None = None) -> dict:
+                            progress: bool = True, fov: bool = True, min_score_small: float | None = None,
+                            quota=None, quota_min_score: float = 0.1) -> dict:
     """:func:`filter_pseudo_labels`, returning ``{"out": Path, "frames": n, "totals": {...},
-    "without_pp": [frames that had no PP score]}`` for reports."""
+    "without_pp": [frames that had no PP score], "cell_floors": [...] or None}`` for reports."""
     owner = "filter_pseudo_labels"
     num = (int, float)
     check_param("percentile", percentile, isinstance(percentile, num) and 0 <= percentile <= 100,
@@ -253,6 +325,13 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
     check_param("min_score_small", min_score_small,
                 min_score_small is None or (isinstance(min_score_small, num) and math.isfinite(min_score_small)),
                 "None or a finite float", owner)
+    if quota is not None:
+        q = np.asarray(quota)
+        check_param("quota", quota, q.shape == (N_CELLS,) and np.issubdtype(q.dtype, np.integer) and (q >= 0).all(),
+                    f"None or {N_CELLS} counts >= 0 (label_quota)", owner)
+        quota = q.astype(np.int64)
+    check_param("quota_min_score", quota_min_score,
+                isinstance(quota_min_score, num) and math.isfinite(quota_min_score), "a finite float", owner)
     ds = Dataset(data)
     pred_dir, out_dir = Path(pred_dir), Path(out_dir)
     if not pred_dir.is_dir():
@@ -276,28 +355,44 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
             raise DataError(f"no PP scores in {ds.root / 'pp_score'} (run modest-bench pp-score "
                             f"--data {ds.root}, or disable the PP filter)")
         no_pp = frozenset(manifest.get("skipped", {}))
-    fn = partial(_filter_one, str(ds.root), str(pred_dir), bool(use_pp), no_pp, float(percentile),
-                 float(gamma), float(nms_iou), float(min_score), bool(fast), bool(fov),
-                 None if min_score_small is None else float(min_score_small))
-    results = map_frames(fn, ids, workers=workers, executor=executor, ray_address=ray_address,
-                         desc="pseudo-labels", progress=progress)
+    run = partial(_filter_one, str(ds.root), str(pred_dir), bool(use_pp), no_pp, float(percentile),
+                  float(gamma), float(nms_iou), float(min_score), bool(fast), bool(fov),
+                  None if min_score_small is None else float(min_score_small))
+    floors = None
+    if quota is not None:
+        # greedy NMS keeps a box iff no kept higher-scored box overlaps it, so the survivors
+        # at the lowest floor, cut at a cell's floor, are (up to boxes of other cells) the
+        # survivors at that floor: one pass finds the floors, the second applies them
+        first = map_frames(partial(run, (float(quota_min_score),) * N_CELLS), ids, workers=workers,
+                           executor=executor, ray_address=ray_address, desc="pseudo-label quota",
+                           progress=progress)
+        scored = [r[3] for r in first if r[3] is not None]
+        scores = np.concatenate([s for s, _ in scored]) if scored else np.zeros(0)
+        cells = np.concatenate([c for _, c in scored]) if scored else np.zeros(0, np.int64)
+        own = np.array([min_score if (c % 2 == 0 or min_score_small is None) else min_score_small
+                        for c in range(N_CELLS)], np.float64)
+        floors = quota_floors(scores, cells, quota, own, float(quota_min_score))
+    results = map_frames(partial(run, None if floors is None else tuple(floors)), ids, workers=workers,
+                         executor=executor, ray_address=ray_address, desc="pseudo-labels", progress=progress)
     totals = {"boxes": 0, "low_score": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
     without = []
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
-        for fid, text, stats in results:
+        for fid, text, stats, _ in results:
             (tmp / f"{fid}.txt").write_text(text)
             for k in totals:
                 totals[k] += stats[k]
             if use_pp and not stats["pp_filtered"] and stats["boxes"]:
                 without.append(fid)
-    return {"out": out_dir, "frames": len(ids), "totals": totals, "without_pp": without}
+    return {"out": out_dir, "frames": len(ids), "totals": totals, "without_pp": without,
+            "cell_floors": None if floors is None else [round(float(f), 6) for f in floors]}
 
 
 def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: bool = True,
                          percentile: float = 20.0, gamma: float = 0.7, nms_iou: float = 0.1,
                          min_score: float = 0.0, workers: int | None = None, executor: str = "local",
                          ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
-                         progress: bool = True, fov: bool = True, min_score_small: float | None = None) -> Path:
+                         progress: bool = True, fov: bool = True, min_score_small: float | None = None,
+                         quota=None, quota_min_score: float = 0.1) -> Path:
     """Turn a prediction folder into the next round's pseudo-labels.
 
     Parameters
@@ -324,7 +419,15 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
         The floor for footprints under :data:`SMALL_AREA` m^2 instead of ``min_score``: a
         detector whose small objects peak on their own heatmap (``bev``) scores them on
         their own scale.
-
+    quota : ndarray of shape (:data:`N_CELLS`,) of int, or None
+        Keep at least this many boxes in each quota cell (camera-depth band x footprint
+        group, :func:`quota_cells`; :func:`label_quota` counts a folder's, e.g. the seeds'):
+        a cell's floor falls below ``min_score`` / ``min_score_small`` until it holds its
+        quota, to no lower than ``quota_min_score``. Without it a detector trained on a
+        round's labels, which scores what they missed as background, hands on fewer labels
+        each round, far ones first.
+    quota_min_score : float
+        The lowest floor a quota may bring a cell to.
     Returns
     -------
     Path
@@ -340,4 +443,4 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
     """
     return run_pseudo_label_filter(data, pred_dir, out_dir, split, use_pp, percentile, gamma, nms_iou,
                                    min_score, workers, executor, ray_address, overwrite, fast,
-                                   progress, fov, min_score_small)["out"]
+                                   progress, fov, min_score_small, quota, quota_min_score)["out"]

@@ -340,3 +340,136 @@ def test_fov_filter_runs_after_nms():
     everything, stats = filter_frame(labels, pts, calib)
     np.testing.assert_array_equal(everything.loc, labels.loc[[0, 2, 3]])
     assert stats["fov"] == 0
+
+
+# ----------------------------------------------------------------------------- label quota
+def test_quota_cells_and_floors_hand_worked():
+    from modest_bench.kitti import Labels
+    from modest_bench.reference.pseudo_labels import N_CELLS, quota_cells, quota_floors
+
+    # camera depth z 10, 30 (a band's far edge belongs to the next band), 49.9, 60, 80, 95;
+    # KITTI dims are h, w, l: 0.6 x 0.6 m is small, 2 x 4.5 m large, 1.2 x 1.2 m (1.44 m^2) small
+    dims = [[1.7, 0.6, 0.6], [1.5, 2.0, 4.5], [1.7, 1.2, 1.2], [1.5, 2.0, 4.5], [1.7, 0.6, 0.6], [1.5, 2.0, 4.5]]
+    labels = Labels.from_boxes(loc=[[0, 1, z] for z in (10, 30, 49.9, 60, 80, 95)], dims=dims, ry=np.zeros(6))
+    np.testing.assert_array_equal(quota_cells(labels), [1, 2, 3, 4, 7, 6])
+    # one cell's survivors score 0.9, 0.5, 0.3, 0.2 (others elsewhere); its own floor is 0.4
+    scores = np.array([0.9, 0.5, 0.3, 0.2, 0.95, 0.05])
+    cells = np.array([2, 2, 2, 2, 3, 3])
+    own = np.full(N_CELLS, 0.4)
+    for q, want in ((0, 0.4), (1, 0.4), (2, 0.4), (3, 0.3), (4, 0.2), (5, 0.1), (50, 0.1)):
+        quota = np.zeros(N_CELLS, np.int64)
+        quota[2] = q
+        got = quota_floors(scores, cells, quota, own, lowest=0.1)
+        assert got[2] == pytest.approx(want), q
+        np.testing.assert_array_equal(np.delete(got, 2), np.delete(own, 2))  # other cells untouched
+    quota = np.zeros(N_CELLS, np.int64)
+    quota[3] = 2  # the second-best there scores 0.05: the floor stops at the lowest allowed
+    assert quota_floors(scores, cells, quota, own, lowest=0.1)[3] == pytest.approx(0.1)
+
+
+def test_filter_frame_cell_floors():
+    from modest_bench.reference.pseudo_labels import N_CELLS, filter_frame
+    from test_pp_score import calib_for_world
+
+    calib = calib_for_world()
+    rng = np.random.default_rng(4)
+    # cars at 12, 40 and 65 m ahead, a pedestrian at 40 m, all scored 0.5
+    boxes = np.array([[12.0, 0, 0, 4, 2, 1.5, 0], [40.0, 3, 0, 4, 2, 1.5, 0], [65.0, -3, 0, 4, 2, 1.5, 0],
+                      [40.0, -6, 0, 0.6, 0.6, 1.7, 0]])
+    pts = np.concatenate([b[:3] + rng.uniform(-0.2, 0.2, (20, 3)) for b in boxes])
+    labels = lidar_to_labels(boxes, calib, score=[0.5] * 4)
+    floors = np.full(N_CELLS, 0.6)
+    floors[[2, 5]] = 0.45  # large 30-50 m and small 50-80 m pass
+    kept, stats = filter_frame(labels, pts, calib, None, cell_floors=floors, min_score=0.0)
+    np.testing.assert_array_equal(kept.loc, labels.loc[[1]])
+    assert stats["low_score"] == 3
+    floors[3] = 0.45  # and the small 30-50 m one
+    kept, _ = filter_frame(labels, pts, calib, None, cell_floors=floors)
+    np.testing.assert_array_equal(kept.loc, labels.loc[[1, 3]])
+
+
+def write_spaced_predictions(data, pred_dir, seed=0) -> dict:
+    """Per frame, boxes centred on scan points at least 6 m apart (no two overlap, so NMS
+    keeps every one), alternately cars (4 x 2 m) and pedestrians (0.6 x 0.6 m), random
+    scores. Returns {frame: Labels}."""
+    ds, rng, out = Dataset(data), np.random.default_rng(seed), {}
+    for fid in ds.split("train"):
+        pts = ds.points(fid)[:, :3]
+        centres = []
+        for i in rng.permutation(len(pts)):
+            if all(np.hypot(*(pts[i, :2] - c[:2])) >= 6.0 for c in centres):
+                centres.append(pts[i])
+            if len(centres) == 8:
+                break
+        boxes = np.array([[*c[:2], c[2], 4.0, 2.0, 1.5, 0.3] if k % 2 == 0 else [*c[:2], c[2], 0.6, 0.6, 1.7, 0.0]
+                          for k, c in enumerate(centres)])
+        out[fid] = lidar_to_labels(boxes, ds.calib(fid), type="Car", score=rng.uniform(0.05, 1.0, len(boxes)))
+        write_labels(Path(pred_dir) / f"{fid}.txt", out[fid])
+    return out
+
+
+def test_quota_keeps_each_cells_best_down_to_its_count(world_pp, tmp_path):
+    from modest_bench.reference.pseudo_labels import N_CELLS, quota_cells, run_pseudo_label_filter
+
+    pred = tmp_path / "pred"
+    preds = write_spaced_predictions(world_pp, pred)
+    before = {p.name: p.read_bytes() for p in pred.iterdir()}
+    kw = dict(use_pp=False, fov=False, workers=1, progress=False, min_score=0.7, min_score_small=0.6)
+    plain = run_pseudo_label_filter(world_pp, pred, tmp_path / "plain", **kw)
+    zero = run_pseudo_label_filter(world_pp, pred, tmp_path / "zero", quota=np.zeros(N_CELLS, np.int64), **kw)
+    assert zero["totals"] == plain["totals"] and zero["cell_floors"] == [0.7, 0.6] * (N_CELLS // 2)
+    assert {p.name: p.read_text() for p in (tmp_path / "zero").iterdir()} == \
+           {p.name: p.read_text() for p in (tmp_path / "plain").iterdir()}
+    # every box is inside the 0-30 m band here; by hand: each cell keeps its own floor's boxes
+    # or, when fewer, its `quota` best, but none under 0.15
+    scores = np.concatenate([lab.score for lab in preds.values()])
+    cells = np.concatenate([quota_cells(lab) for lab in preds.values()])
+    assert set(cells) == {0, 1}
+    quota = np.zeros(N_CELLS, np.int64)
+    quota[0] = int(((cells == 0) & (scores >= 0.7)).sum()) + 4
+    quota[1] = int((cells == 1).sum()) + 3  # more than there are: down to 0.15
+    rep = run_pseudo_label_filter(world_pp, pred, tmp_path / "quota", quota=quota, quota_min_score=0.15, **kw)
+    want = {0: np.sort(scores[cells == 0])[::-1][quota[0] - 1], 1: 0.15}
+    assert rep["cell_floors"][0] == pytest.approx(want[0]) and rep["cell_floors"][1] == 0.15
+    n_kept = {0: 0, 1: 0}
+    for fid, lab in preds.items():
+        got = read_labels(tmp_path / "quota" / f"{fid}.txt")
+        c = quota_cells(lab)
+        sel = lab.score >= np.where(c == 0, want[0], want[1])
+        np.testing.assert_array_equal(got.loc, lab.loc[sel])
+        for k in (0, 1):
+            n_kept[k] += int((sel & (c == k)).sum())
+    assert n_kept[0] == quota[0] and n_kept[1] == int(((cells == 1) & (scores >= 0.15)).sum())
+    assert rep["totals"]["kept"] == n_kept[0] + n_kept[1] > plain["totals"]["kept"]
+    assert {p.name: p.read_bytes() for p in pred.iterdir()} == before
+    with pytest.raises(ConfigError, match="quota"):
+        run_pseudo_label_filter(world_pp, pred, tmp_path / "bad", quota=[1, 2, 3], **kw)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_cli_pseudo_labels_quota_from_a_label_folder(world_pp, tmp_path, capsys):
+    from modest_bench.reference.pseudo_labels import label_quota, quota_cells
+
+    pred = tmp_path / "pred"
+    preds = write_spaced_predictions(world_pp, pred, seed=1)
+    # a "seed" folder: two cars and one pedestrian in every frame
+    seeds = tmp_path / "seeds"
+    for fid, lab in preds.items():
+        c = quota_cells(lab)
+        write_labels(seeds / f"{fid}.txt", lab.subset(np.r_[np.flatnonzero(c == 0)[:2], np.flatnonzero(c == 1)[:1]]))
+    quota = label_quota(seeds)
+    n = len(preds)
+    assert quota[0] == 2 * n and quota[1] == n and quota[2:].sum() == 0
+    common = ["pseudo-labels", "--data", str(world_pp), "--pred", str(pred), "--workers", "1", "--no-pp-filter",
+              "--no-fov-filter", "--min-score", "0.95", "--min-score-small", "0.95"]
+    code, out, err = run_cli(common + ["--out", str(tmp_path / "pl")], capsys)
+    assert code == 0, err
+    code, out, err = run_cli(common + ["--out", str(tmp_path / "plq"), "--quota-from", str(seeds),
+                                       "--quota-min-score", "0.05"], capsys)
+    assert code == 0, err
+    got = label_quota(tmp_path / "plq")
+    assert got[0] == 2 * n and got[1] == n and (label_quota(tmp_path / "pl") < got).any()
+    assert "quota floors (large / small footprint): 0-30 m" in out
+    code, out, err = run_cli(common + ["--out", str(tmp_path / "plx"), "--quota-from", str(tmp_path / "nope")],
+                             capsys)
+    assert code == 2 and "--quota-from" in err and not (tmp_path / "plx").exists()

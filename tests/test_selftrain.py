@@ -278,6 +278,36 @@ def test_min_score_floor_of_pseudo_labels(plugin, scene, seeds, tmp_path):
     assert json.loads((work / "selftrain.json").read_text())["label_source"]["min_score_small"] == 0.95
 
 
+def test_quota_round_keeps_label_counts(plugin, scene, seeds, tmp_path):
+    """The tiny oracle scores 0.9: a floor of 0.95 leaves no R1 label, unless R1 must keep
+    the seeds' count in every depth band and footprint group (--quota-round 0), which brings
+    the floor down to the oracle's score; --quota-round 1 starts only after R1."""
+    def labels_of(work, r):
+        return sum(len(read_labels(p)) for p in (work / f"round_{r:02d}" / "labels").glob("*.txt"))
+
+    runner = CliRunner()
+    base = ["selftrain", "--data", str(scene), "--seeds", str(seeds), "--detector", "tiny", "--rounds", "1",
+            "--no-pp-filter", "--workers", "1", "--min-score", "0.95", "--quota-min-score", "0.5"]
+    r = runner.invoke(cli, base + ["--work", str(tmp_path / "low"), "--min-score", "0.5"])
+    assert r.exit_code == 0, r.output
+    every = labels_of(tmp_path / "low", 1)
+    assert every > 0
+    for flag, want in ((["--no-quota"], 0), (["--quota-round", "0"], every), (["--quota-round", "1"], 0)):
+        work = tmp_path / "w".join(flag)
+        r = runner.invoke(cli, base + ["--work", str(work)] + flag)
+        assert r.exit_code == 0, r.output
+        assert labels_of(work, 1) == want, flag
+        src = json.loads((work / "selftrain.json").read_text())["label_source"]
+        assert src["quota_round"] == (None if flag == ["--no-quota"] else int(flag[1]))
+        assert src["quota_min_score"] == 0.5
+    r = runner.invoke(cli, base + ["--work", str(tmp_path / "wx"), "--no-quota", "--quota-round", "1"])
+    assert r.exit_code == 2 and "not both" in r.output and not (tmp_path / "wx").exists()
+    from modest_bench.rounds import PseudoLabels
+
+    with pytest.raises(ConfigError, match="quota_round"):
+        PseudoLabels(quota_round=-1)
+
+
 def test_self_training_frames_need_not_be_seed_frames(plugin, scene, seeds, tmp_path):
     """Table 8: R0 trains on the seeded frames only, predicts on every self-training frame,
     and the later rounds train on all of them."""

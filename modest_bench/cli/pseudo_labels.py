@@ -26,28 +26,40 @@ from .options import data_option, executor_options, split_option
               help="Drop predictions scoring below this first.")
 @click.option("--min-score-small", type=float, default=None,
               help="The floor for footprints under 1.5 m^2 (people, bicycles) instead of --min-score.")
+@click.option("--quota-from", "quota_from", type=click.Path(exists=True, file_okay=False), default=None,
+              help="A label folder (e.g. the seeds): each camera-depth band (0-30, 30-50, 50-80, 80+ m) "
+                   "and footprint group keeps at least as many boxes as it holds there, the score floor "
+                   "falling as far as --quota-min-score.")
+@click.option("--quota-min-score", type=float, default=0.1, show_default=True,
+              help="The lowest floor --quota-from may bring a cell to.")
 @click.option("--no-fov-filter", "no_fov", is_flag=True,
               help="Keep boxes outside the camera view too (the authors keep only those whose "
                    "centre projects into the image).")
 @executor_options
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
 def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_iou, min_score, min_score_small,
-                  no_fov, workers, executor, ray_address, overwrite):
+                  quota_from, quota_min_score, no_fov, workers, executor, ray_address, overwrite):
     """Drop predicted boxes that hold no point or (MODEST) whose points are mostly
     persistent (PP percentile > gamma), then BEV NMS, then boxes outside the camera view; write Dynamic labels, one file a
     frame of SPLIT."""
-    from ..reference.pseudo_labels import run_pseudo_label_filter
+    from ..reference.pseudo_labels import label_quota, quota_band_names, run_pseudo_label_filter
 
+    quota = None if quota_from is None else label_quota(quota_from)
     rep = run_pseudo_label_filter(data, pred_dir, out_dir, split=split, use_pp=not no_pp,
                                   percentile=percentile, gamma=gamma, nms_iou=nms_iou,
                                   min_score=min_score, min_score_small=min_score_small, workers=workers,
                                   executor=executor,
-                                  ray_address=ray_address, overwrite=overwrite, fov=not no_fov)
+                                  ray_address=ray_address, overwrite=overwrite, fov=not no_fov,
+                                  quota=quota, quota_min_score=quota_min_score)
     t = rep["totals"]
     pp_part = "empty" if no_pp else "empty or persistent"
     click.echo(f"pseudo-labels: {rep['frames']} frames, {t['boxes']} boxes -> {t['kept']} kept "
                f"({t['low_score']} below min score, {t['empty_or_pp']} {pp_part}, {t['nms']} by NMS, {t['fov']} outside the camera view) "
                f"-> {rep['out']}")
+    if rep["cell_floors"] is not None:
+        click.echo("quota floors (large / small footprint): " + ", ".join(
+            f"{band} m {rep['cell_floors'][2 * i]:.3f} / {rep['cell_floors'][2 * i + 1]:.3f}"
+            for i, band in enumerate(quota_band_names())))
     if rep["without_pp"]:
         click.echo(f"note: {len(rep['without_pp'])} frames had no PP score (no traversals); "
                    f"PP filter not applied there", err=True)

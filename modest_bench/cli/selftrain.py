@@ -29,6 +29,14 @@ from .train import detector_options
 @click.option("--min-score-small", type=click.FloatRange(0, 1), default=None,
               help="The same for footprints under 1.5 m^2, people and bicycles (default: the detector's "
                    "pseudo_label_min_score_small; bev 0.3; else --min-score).")
+@click.option("--quota-round", type=click.IntRange(min=0), default=None,
+              help="From the round after it, each camera-depth band (0-30, 30-50, 50-80, 80+ m) and "
+                   "footprint group keeps at least as many pseudo-labels as that round's labels had "
+                   "there (0: the seeds), its score floor falling as far as --quota-min-score "
+                   "(default: the detector's pseudo_label_quota_round; bev 1).")
+@click.option("--no-quota", is_flag=True, help="The score floors alone pick the pseudo-labels.")
+@click.option("--quota-min-score", type=click.FloatRange(0, 1), default=None,
+              help="The lowest floor a quota may bring a cell to (default 0.1).")
 @click.option("--no-fov-filter", "no_fov", is_flag=True,
               help="Pseudo-labels keep boxes outside the camera view too (the authors keep only those "
                    "whose centre projects into the image).")
@@ -38,7 +46,8 @@ from .train import detector_options
 @seed_option
 @executor_options
 def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, warm_start, protocol, min_score,
-              min_score_small, no_fov, train_scenes, seed, workers, executor, ray_address):
+              min_score_small, quota_round, no_quota, quota_min_score, no_fov, train_scenes, seed, workers, executor,
+              ray_address):
     """Self-train a detector; prints the R0..RK table (also in WORK/summary.md)."""
     from ..selftrain import selftrain as run
 
@@ -46,12 +55,17 @@ def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, w
         raise click.UsageError("give either --seeds or --supervised, not both")
     if not supervised and not seeds:
         raise click.UsageError("--seeds is required (or --supervised to train on ground truth)")
+    if no_quota and quota_round is not None:
+        raise click.UsageError("give either --quota-round or --no-quota, not both")
     res = run(data, work, seeds=seeds, detector=detector, rounds=rounds, supervised=supervised,
               pp_filter=not no_pp, warm_start=warm_start, seed=seed,
               detector_options=options, workers=workers, executor=executor,
               ray_address=ray_address, protocol=protocol,
               filter_options={**({} if min_score is None else {"min_score": min_score}),
                               **({} if min_score_small is None else {"min_score_small": min_score_small}),
+                              **({} if quota_round is None else {"quota_round": quota_round}),
+                              **({"quota_round": None} if no_quota else {}),
+                              **({} if quota_min_score is None else {"quota_min_score": quota_min_score}),
                               **({"fov": False} if no_fov else {})} or None,
               train_scenes=train_scenes)
     done = [r["round"] for r in res["rounds"] if r["skipped"]]

@@ -166,6 +166,13 @@ class BEVDetector:
     #: (small labels 284 -> 22).
     pseudo_label_min_score = 0.4
     pseudo_label_min_score_small = 0.3
+    #: the floors pick R1's labels; from R2 on each depth band and footprint group keeps at
+    #: least R1's count (:class:`~modest_bench.rounds.PseudoLabels`). A detector trained on a
+    #: round's labels learns the objects they miss as background and scores them lower, so
+    #: fixed floors hand on fewer labels every round, the far ones first (demo, R1 -> R10:
+    #: 1,086 -> 609, recall at 50-80 m 12.2 -> 1.0 %). Keeping the seeds' count instead
+    #: (quota_round 0) keeps their precision too (58-60 % against R1's 70 %).
+    pseudo_label_quota_round = 1
 
     def __init__(self, epochs: int = 8, batch_size: int = 4, lr: float = 3e-3, weight_decay: float = 1e-4,
                  cell: float = 0.5, stride: int = 2, x_range=(0.0, 84.0), y_range=(-48.0, 48.0),
