@@ -47,7 +47,7 @@ from modest_bench.kitti import DYNAMIC, Labels, read_labels
 from .pp_score import load_pp_score, read_manifest
 
 __all__ = ["pseudo_label_keep_reference", "pseudo_label_keep", "filter_frame", "filter_pseudo_labels",
-           "run_pseudo_label_filter", "quota_cells", "quota_band_names", "label_quota", "quota_floors"]
+           "run_pseudo_label_filter", "quota_cells", "cell_floors_of", "quota_band_names", "label_quota", "quota_floors"]
 
 #: footprint (m^2) under which ``min_score_small`` applies: people and bicycles, the boxes
 #: the ``bev`` detector puts on its second heatmap (its ``small_area``)
@@ -66,6 +66,15 @@ def quota_cells(labels: Labels) -> np.ndarray:
 
 #: number of quota cells
 N_CELLS = 2 * (len(QUOTA_BANDS) + 1)
+
+
+def cell_floors_of(min_score: float, min_score_small: float | None = None) -> np.ndarray:
+    """(:data:`N_CELLS`,) score floors: ``min_score`` in every cell, ``min_score_small`` (when
+    given) in the cells of footprints under :data:`SMALL_AREA`."""
+    floors = np.full(N_CELLS, float(min_score))
+    if min_score_small is not None:
+        floors[1::2] = float(min_score_small)
+    return floors
 
 
 def quota_band_names() -> list[str]:
@@ -208,16 +217,22 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
     stats : dict
         ``boxes``, ``low_score``, ``empty_or_pp`` (dropped by 1-2), ``nms``, ``fov``, ``kept``.
     """
-    idx, stats = _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, min_score, fast,
-                             image_size, min_score_small, cell_floors)
+    if cell_floors is None:
+        cell_floors = cell_floors_of(min_score, min_score_small)
+    idx, stats = _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, image_size, cell_floors)
+    return _as_pseudo_labels(labels, idx), stats
+
+
+def _as_pseudo_labels(labels: Labels, idx) -> Labels:
+    """The kept boxes as pseudo-labels: type ``Dynamic``, no score, input order."""
     if not len(labels):
-        return Labels.empty(), stats
-    return dataclasses.replace(labels.subset(idx), score=None).with_type(DYNAMIC), stats
+        return Labels.empty()
+    return dataclasses.replace(labels.subset(idx), score=None).with_type(DYNAMIC)
 
 
-def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, min_score, fast, image_size,
-                min_score_small, cell_floors):
-    """:func:`filter_frame`'s decision: (sorted indices of the kept boxes, stats)."""
+def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, image_size, cell_floors):
+    """:func:`filter_frame`'s decision, ``cell_floors`` a floor per quota cell: (sorted
+    indices of the kept boxes, stats)."""
     n = len(labels)
     stats = {"boxes": n, "low_score": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
     if n == 0:
@@ -225,12 +240,7 @@ def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, min_score
     if labels.score is None:  # unscored boxes: no score cut, NMS keeps file order
         scores, alive = np.zeros(n), np.ones(n, bool)
     else:
-        if cell_floors is not None:
-            floor = np.asarray(cell_floors, np.float64)[quota_cells(labels)]
-        else:
-            floor = np.full(n, float(min_score))
-            if min_score_small is not None:
-                floor[labels.dims[:, 1] * labels.dims[:, 2] < SMALL_AREA] = min_score_small
+        floor = np.asarray(cell_floors, np.float64)[quota_cells(labels)]
         scores, alive = labels.score, labels.score >= floor
     stats["low_score"] = int((~alive).sum())
     boxes = labels_to_lidar(labels, calib)
@@ -251,8 +261,7 @@ def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, min_score
 
 
 def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percentile: float,
-                gamma: float, nms_iou: float, min_score: float, fast: bool, fov: bool,
-                min_score_small: float | None, cell_floors: tuple | None, fid: str):
+                gamma: float, nms_iou: float, fast: bool, fov: bool, cell_floors: tuple, fid: str):
     """Worker: (frame, label text, stats, (scores, quota cells) of the kept boxes or None)."""
     data = Dataset(root)
     labels = read_labels(Path(pred_dir) / f"{fid}.txt")
@@ -264,10 +273,10 @@ def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percen
     if use_pp and fid not in no_pp and len(labels):
         pp = load_pp_score(root, fid)
     image_size = data.image_size(fid) if fov else None
-    idx, stats = _kept_index(labels, pts, data.calib(fid), pp, percentile, gamma, nms_iou, min_score, fast,
-                             image_size, min_score_small, cell_floors)
+    idx, stats = _kept_index(labels, pts, data.calib(fid), pp, percentile, gamma, nms_iou, fast, image_size,
+                             cell_floors)
     stats["pp_filtered"] = pp is not None
-    kept = dataclasses.replace(labels.subset(idx), score=None).with_type(DYNAMIC) if len(labels) else Labels.empty()
+    kept = _as_pseudo_labels(labels, idx)
     scored = None if labels.score is None else (labels.score[idx], quota_cells(labels.subset(idx)))
     return fid, "".join(line + "\n" for line in kept.to_lines()), stats, scored
 
@@ -356,9 +365,9 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                             f"--data {ds.root}, or disable the PP filter)")
         no_pp = frozenset(manifest.get("skipped", {}))
     run = partial(_filter_one, str(ds.root), str(pred_dir), bool(use_pp), no_pp, float(percentile),
-                  float(gamma), float(nms_iou), float(min_score), bool(fast), bool(fov),
-                  None if min_score_small is None else float(min_score_small))
-    floors = None
+                  float(gamma), float(nms_iou), bool(fast), bool(fov))
+    floors = cell_floors_of(min_score, min_score_small)
+    reported = None
     if quota is not None:
         # greedy NMS keeps a box iff no kept higher-scored box overlaps it, so the survivors
         # at the lowest floor, cut at a cell's floor, are (up to boxes of other cells) the
@@ -369,10 +378,8 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
         scored = [r[3] for r in first if r[3] is not None]
         scores = np.concatenate([s for s, _ in scored]) if scored else np.zeros(0)
         cells = np.concatenate([c for _, c in scored]) if scored else np.zeros(0, np.int64)
-        own = np.array([min_score if (c % 2 == 0 or min_score_small is None) else min_score_small
-                        for c in range(N_CELLS)], np.float64)
-        floors = quota_floors(scores, cells, quota, own, float(quota_min_score))
-    results = map_frames(partial(run, None if floors is None else tuple(floors)), ids, workers=workers,
+        floors = reported = quota_floors(scores, cells, quota, floors, float(quota_min_score))
+    results = map_frames(partial(run, tuple(float(f) for f in floors)), ids, workers=workers,
                          executor=executor, ray_address=ray_address, desc="pseudo-labels", progress=progress)
     totals = {"boxes": 0, "low_score": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
     without = []
@@ -384,7 +391,7 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
             if use_pp and not stats["pp_filtered"] and stats["boxes"]:
                 without.append(fid)
     return {"out": out_dir, "frames": len(ids), "totals": totals, "without_pp": without,
-            "cell_floors": None if floors is None else [round(float(f), 6) for f in floors]}
+            "cell_floors": None if reported is None else [round(float(f), 6) for f in reported]}
 
 
 def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: bool = True,
