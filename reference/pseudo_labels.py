@@ -303,7 +303,8 @@ def label_quota(label_dir, frames=None, scale: float = 1.0) -> np.ndarray:
 def quota_floors(scores, cells, quota, floors, lowest: float) -> np.ndarray:
     """The score floor of each cell that keeps at least ``quota[c]`` of the scored survivors
     ``(scores, cells)``: the cell's own floor ``floors[c]``, lowered to its ``quota[c]``-th
-    best score when that is lower, and never below ``lowest``."""
+    best score when that is lower, but not below ``lowest`` (a quota only lowers a floor:
+    one already under ``lowest`` stays)."""
     out = np.asarray(floors, np.float64).copy()
     scores, cells = np.asarray(scores, np.float64), np.asarray(cells, np.int64)
     for c in range(N_CELLS):
@@ -311,7 +312,7 @@ def quota_floors(scores, cells, quota, floors, lowest: float) -> np.ndarray:
             continue
         mine = np.sort(scores[cells == c])[::-1]
         need = mine[quota[c] - 1] if len(mine) >= quota[c] else lowest
-        out[c] = max(min(out[c], need), lowest)
+        out[c] = min(out[c], max(need, lowest))
     return out
 
 

@@ -365,6 +365,8 @@ def test_quota_cells_and_floors_hand_worked():
     quota = np.zeros(N_CELLS, np.int64)
     quota[3] = 2  # the second-best there scores 0.05: the floor stops at the lowest allowed
     assert quota_floors(scores, cells, quota, own, lowest=0.1)[3] == pytest.approx(0.1)
+    # a quota only lowers a floor: a cell whose own floor is under the lowest keeps it
+    assert quota_floors(scores, cells, quota, np.full(N_CELLS, 0.0), lowest=0.1)[3] == 0.0
 
 
 def test_filter_frame_cell_floors():
