@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .box_errors import iou_shortfall, iou_shortfall_table, label_box_errors, label_box_table
 from .dataset import Dataset
 from .evaluation.tables import table_rows
 from .io_utils import write_json, write_text
@@ -33,48 +34,6 @@ def label_quality_table(result: dict, iou: str = "0.25") -> str:
 
 def max_recall_table(result: dict, iou: str = "0.25") -> str:
     return _markdown(result, "max_recall", iou, "method")
-
-
-def label_heights(data, labels: dict, frames, ranges=((0, 30), (30, 50), (50, 80)), max_dist: float = 1.0) -> dict:
-    """Vertical errors of label sets against GT: ``{name: {"lo-hi": {"bottom", "height", "n"}}}``.
-
-    Each label box is paired with the nearest GT box of its frame whose BEV centre lies
-    within ``max_dist`` m (camera x, z); ``bottom`` is the mean signed error of its bottom
-    (m, positive: floats above the GT bottom), ``height`` that of its height; ranges are
-    the GT box's camera z. This is what BEV precision/recall cannot show: why 3D AP moves.
-    """
-    ds = Dataset(data)
-    out = {}
-    for name, d in labels.items():
-        errs = []
-        for fid in frames:
-            gt = ds.labels(fid)
-            gt = gt.subset(gt.type != "DontCare")
-            path = Path(d) / f"{fid}.txt"
-            if not len(gt) or not path.is_file():
-                continue
-            lab = read_labels(path)
-            for i in range(len(lab)):
-                dist = np.hypot(gt.loc[:, 0] - lab.loc[i, 0], gt.loc[:, 2] - lab.loc[i, 2])
-                j = int(np.argmin(dist))
-                if dist[j] < max_dist:  # camera y points down
-                    errs.append((gt.loc[j, 2], gt.loc[j, 1] - lab.loc[i, 1], lab.dims[i, 0] - gt.dims[j, 0]))
-        e = np.array(errs).reshape(-1, 3)
-        out[name] = {}
-        for lo, hi in ranges:
-            m = (e[:, 0] >= lo) & (e[:, 0] < hi)
-            out[name][f"{lo}-{hi}"] = {"bottom": float(e[m, 1].mean()) if m.any() else None,
-                                       "height": float(e[m, 2].mean()) if m.any() else None, "n": int(m.sum())}
-    return out
-
-
-def label_heights_table(heights: dict) -> str:
-    ranges = list(next(iter(heights.values())))
-    lines = ["| labels | " + " | ".join(f"{r} m" for r in ranges) + " |", "|---|" + "---|" * len(ranges)]
-    for name, by in heights.items():
-        cells = ["-" if c["n"] == 0 else f"{c['bottom']:+.2f} / {c['height']:+.2f} ({c['n']})" for c in by.values()]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
 
 
 def ap(result: dict, name: str, metric="ap_bev_r40", iou="0.25", rng="0-80") -> float:
@@ -198,8 +157,12 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
         labels[f"after R{r}"] = handed_on_labels(work / "modest", r, out / "pseudo_labels" / f"after_R{r}")
     quality = evaluate({n: str(p) for n, p in labels.items()}, data=str(data), split="train", frames=frames)
     write_json(out / "eval_labels_train.json", quality)
-    heights = label_heights(data, labels, frames)
-    write_json(out / "label_heights_train.json", heights)
+    boxes = label_box_errors(data, labels, frames)
+    write_json(out / "label_boxes_train.json", boxes)
+    test_frames = ds.split("test")
+    round_preds = {f"R{r}": RoundDir(work / "modest", r).pred_test for r in range(k + 1)}
+    shortfall = iou_shortfall(data, {**round_preds, "Supervised": detections["Supervised"]}, test_frames)
+    write_json(out / "iou_shortfall_test.json", shortfall)
 
     figs = out / "figures"
     train = ds.split("train")
@@ -227,10 +190,12 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
     md += ["", "## Table 1: detection on test, AP_BEV / AP_3D, IoU 0.25", "", ap_table(test, "0.25"),
            "## The same at IoU 0.5", "", ap_table(test, "0.5"),
            "## Label quality on train: precision / recall at BEV IoU 0.25", "", label_quality_table(quality, "0.25"),
-           "## Label heights on train: mean bottom / height error vs GT, m (matched boxes)", "",
-           "Positive bottom: the boxes float above the ground; negative height: too short. "
-           "Errors that grow from round to round are what pulls AP_3D down while AP_BEV rises.", "",
-           label_heights_table(heights),
+           "## Label boxes on train: mean error vs GT, m (matched boxes)", "",
+           "Bottom / height: a positive bottom floats above the ground, a negative height is too short; "
+           "errors that grow from round to round pull AP_3D down while AP_BEV rises.", "",
+           label_box_table(boxes, ("bottom", "height")),
+           "Length / width: boxes that shrink from round to round lose IoU 0.5 matches while IoU 0.25 holds.", "",
+           label_box_table(boxes, ("length", "width")),
            "Seeds against the paper (targets of the world: within 10 points, pedestrians >= 5, cyclists >= 20; "
            "`bench/realism.py`):", "", *seed_targets(quality), "",
            "## Max recall per class on test (BEV IoU 0.25, 0-80 m)", "", max_recall_table(test), "",
@@ -238,6 +203,10 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
            round_trend_table(rounds), "",
            "### AP_BEV / AP_3D at IoU 0.5 by range, per round", "", ap_table(rounds, "0.5"), "",
            "### Max recall per class, per round (BEV IoU 0.25, 0-80 m)", "", max_recall_table(rounds), "",
+           "### Why IoU 0.5 is missed (test, per round)", "",
+           "Of the GT objects whose best box reaches BEV IoU 0.25: the percentage whose box reaches 0.5, as "
+           "predicted / with the GT's length and width / with its yaw / with its centre (the other errors kept).", "",
+           iou_shortfall_table(shortfall), "",
            "## PP score of mobile-object points vs background (paper Fig. 4)", "",
            f"Mean PP score: objects {hist['object_mean']:.2f}, background {hist['background_mean']:.2f}.", "",
            "![PP histogram](figures/pp_histogram.png)", "",

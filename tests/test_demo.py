@@ -105,3 +105,26 @@ def test_report_shows_every_round_per_class(demo_out):
     rec = [ln for ln in lines[per_class:per_class + 6] if ln.startswith("| R1 |")][0].split("|")[2:-1]
     classes = list(json.loads((demo_out / "eval_test.json").read_text())["protocol"]["classes"]) + ["all"]
     assert [c.strip() for c in rec] == [f"{r1['max_recall_bev']['0.25'][c]['0-80']:.1f}" for c in classes]
+
+
+def test_report_says_why_iou_half_is_missed(demo_out):
+    """The shortfall table: a row per round and the supervised one, each the json's cells,
+    the json what iou_shortfall finds in those rounds' test predictions."""
+    from modest_bench.box_errors import iou_shortfall
+    from modest_bench.dataset import Dataset
+
+    lines = (demo_out / "report.md").read_text().splitlines()
+    at = lines.index("### Why IoU 0.5 is missed (test, per round)")
+    rows = {ln.split("|")[1].strip(): ln.split("|")[2:-1] for ln in lines[at:at + 10]
+            if ln.startswith("| ") and "---" not in ln and not ln.startswith("| method")}
+    assert list(rows) == ["R0", "R1", "Supervised"]
+    s = json.loads((demo_out / "iou_shortfall_test.json").read_text())
+    for name, cells in rows.items():
+        for c, cell in zip(s[name].values(), cells):
+            want = "-" if c["n"] == 0 else f"{c['reach']:.0f} / {c['size']:.0f} / {c['yaw']:.0f} / {c['centre']:.0f} ({c['n']})"
+            assert cell.strip() == want
+    work = demo_out / "work"
+    folders = {"R0": work / "modest" / "round_00" / "pred_test", "R1": work / "modest" / "round_01" / "pred_test",
+               "Supervised": work / "supervised" / "round_00" / "pred_test"}
+    data = demo_out / "data"
+    assert iou_shortfall(data, folders, Dataset(data).split("test")) == s
