@@ -40,7 +40,7 @@ from modest_bench.dataset import Dataset
 from modest_bench.errors import ConfigError, ContractError, DataError, check_param
 from modest_bench.executors import map_frames
 from modest_bench.geometry import in_camera_fov, labels_to_lidar, points_in_boxes
-from modest_bench.io_utils import atomic_dir
+from modest_bench.io_utils import atomic_dir, check_replaceable
 from modest_bench.iou import nms_bev
 from modest_bench.kitti import DYNAMIC, Labels, read_labels
 
@@ -350,6 +350,7 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
         raise ConfigError(f"--out must differ from --pred (inputs are never modified): {out_dir}")
     if out_dir.exists() and not overwrite:
         raise ConfigError(f"{out_dir} exists; pass overwrite=True (--overwrite) to replace it")
+    check_replaceable(out_dir, "output")  # before the work, not after it
     ids = ds.split(split)
     known = set(ids)
     for p in sorted(pred_dir.glob("*.txt")):

@@ -206,6 +206,21 @@ def test_synth_overwrite_does_not_trust_any_synth_json(tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["drive.bag", "synth.json"]
 
 
+def test_pseudo_labels_refuse_a_foreign_out_before_any_work(tmp_path, tiny_lyft_pp, capsys):
+    """--overwrite of a folder modest-bench did not write is refused first: before the
+    predictions are read (here they would be missing) and nothing in it is touched."""
+    out = tmp_path / "labels"
+    out.mkdir()
+    (out / "000001.txt").write_text("my own labels\n")
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    res = run_cli(["pseudo-labels", "--data", tiny_lyft_pp, "--pred", pred, "--out", out, "--overwrite",
+                   "--workers", "1"], capsys)
+    assert res.code == 2
+    one_error_line(res, str(out), "refusing")
+    assert [p.name for p in out.iterdir()] == ["000001.txt"] and (out / "000001.txt").read_text() == "my own labels\n"
+
+
 def test_a_prediction_folder_replaces_only_its_own_kind(tmp_path):
     from modest_bench.detectors.base import write_prediction_dir
     from modest_bench.errors import ConfigError
