@@ -296,6 +296,12 @@ def test_second_stage_refits_extents(scene, trained, tmp_path):
     e_off, rest_off = _size_error(tmp_path / "off", gt, frames)
     np.testing.assert_array_equal(rest_on, rest_off)
     assert e_on <= e_off + 0.05, (e_on, e_off)
+    # the extent floor (the default) only ever lengthens or widens a box, and here it does
+    get_detector("bev", extent_floor=False, **FAST).predict(scene, "test", ckpt, tmp_path / "nofloor")
+    on = np.concatenate([read_labels(pred / f"{f}.txt").dims for f in frames])
+    off = np.concatenate([read_labels(tmp_path / "nofloor" / f"{f}.txt").dims for f in frames])
+    assert on.shape == off.shape and np.all(on[:, 0] == off[:, 0]) and np.all(on[:, 1:] >= off[:, 1:] - 1e-6)
+    assert np.any(on[:, 1:] > off[:, 1:] + 1e-3)
 
 
 def test_predictions_follow_the_contract(scene, trained):

@@ -127,6 +127,18 @@ def test_extents_measure_the_returns_along_the_box_axes():
     np.testing.assert_array_equal(br.refine_extents(grown[None], ground, ext, None)[0], grown)
     # a box of the small group keeps its size where only the large group has a fit
     np.testing.assert_array_equal(br.refine_extents(grown[None], ground, ext, [law, None], [1])[0], grown)
+    # a law that halves the box: the floor keeps it as long and wide as its returns reach
+    half = [[0.0, 0.0, 0.5]] * 2
+    floored = br.refine_extents(grown[None], ground, ext, [half])[0]
+    np.testing.assert_allclose(floored[3:5], [np.ptp(uu[inside]), np.ptp(vv[inside])])
+    np.testing.assert_allclose(br.refine_extents(grown[None], ground, ext, [half], floor=False)[0, 3:5],
+                               0.5 * floored[3:5])
+    # a box with fewer than two returns is not shrunk below its proposal
+    lone = grown.copy()
+    lone[0] += 15.0  # bare road: only ground returns, below the inner band
+    g2, _, e2 = br.box_features(pf, lone[None])
+    assert np.isfinite(g2[0]) and len(pf.inner(lone, g2[0])[0]) < 2
+    np.testing.assert_allclose(br.refine_extents(lone[None], g2, e2, [half])[0, 3:5], lone[3:5])
 
 
 def test_extent_fits_are_per_footprint_group():
@@ -146,13 +158,16 @@ def test_extent_fits_are_per_footprint_group():
     law = {0: (0.5, 0.0, 0.9), 1: (0.4, 0.6, 0.0)}
     sizes = np.stack([np.einsum("kf,kf->k", feats[:, a], np.array([law[g] for g in groups])) for a in (0, 1)], 1)
     coef = br.fit_extents(feats, sizes, groups)
-    out = br.refine_extents(boxes, np.zeros(2 * n), feats, coef, groups)
+    out = br.refine_extents(boxes, np.zeros(2 * n), feats, coef, groups, floor=False)
     err = np.abs(out[:, 3:5] - sizes)
+    # with the floor (the default) the same sizes, none below its extent feature
+    floored = br.refine_extents(boxes, np.zeros(2 * n), feats, coef, groups)[:, 3:5]
+    np.testing.assert_allclose(floored, np.maximum(out[:, 3:5], extent))
     assert err.mean() < 0.02 and err.max() < 0.08, (err.mean(), err.max())
     # one pooled fit for both groups misses the small ones by far more
     pooled = br.fit_extents(feats, sizes, np.zeros(2 * n, np.int64))
     assert pooled[1] is None
-    err_pooled = np.abs(br.refine_extents(boxes, np.zeros(2 * n), feats, pooled)[:, 3:5] - sizes)
+    err_pooled = np.abs(br.refine_extents(boxes, np.zeros(2 * n), feats, pooled, floor=False)[:, 3:5] - sizes)
     assert err_pooled[n:].mean() > 3 * err[n:].mean() + 0.02, (err_pooled[n:].mean(), err[n:].mean())
     few = br.fit_extents(feats[: n + 5], sizes[: n + 5], groups[: n + 5])
     assert few[0] is not None and few[1] is None

@@ -148,6 +148,10 @@ class BEVDetector:
         (:func:`~.bev_refine.fit_extents`), fitted like its ends. The network's sizes run
         larger than its labels' near the car (0.04-0.3 m, every round), and in self-training
         those errors compound; the fit calibrates them against the labels every round.
+    extent_floor : bool
+        With ``refine_extents``: no box ends shorter or narrower than its inner returns'
+        extent along that axis (:func:`~.bev_refine.refine_extents`). The fit hands its
+        labels' shortness on, so without the floor the boxes shorten round after round.
     device : str
         ``auto`` (CUDA when torch sees one, else CPU), ``cpu`` or ``cuda``. CPU runs are
         bit-reproducible; CUDA runs are seeded but may differ in the last bits.
@@ -182,7 +186,7 @@ class BEVDetector:
                  fov_filter: bool = True, min_radius: int = 1, reg_radius: int = 1, small_area: float = 1.5,
                  heading: str = "axis",
                  refine: bool = True, refine_frames: int = 120, refine_on_ground: bool = True,
-                 refine_extents: bool = True,
+                 refine_extents: bool = True, extent_floor: bool = True,
                  device: str = "auto", progress: bool = True):
         check_param("epochs", epochs, isinstance(epochs, int) and epochs >= 1, "an int >= 1", OWNER)
         check_param("batch_size", batch_size, isinstance(batch_size, int) and batch_size >= 1, "an int >= 1", OWNER)
@@ -225,6 +229,7 @@ class BEVDetector:
                     "an int >= 1", OWNER)
         self.refine, self.refine_frames = bool(refine), refine_frames
         self.refine_on_ground, self.refine_extents = bool(refine_on_ground), bool(refine_extents)
+        self.extent_floor = bool(extent_floor)
 
     @property
     def heads(self) -> int:
@@ -242,7 +247,8 @@ class BEVDetector:
                 "min_radius": self.min_radius, "reg_radius": self.reg_radius, "small_area": self.small_area,
                 "heading": self.heading,
                 "refine": self.refine, "refine_frames": self.refine_frames,
-                "refine_on_ground": self.refine_on_ground, "refine_extents": self.refine_extents}
+                "refine_on_ground": self.refine_on_ground, "refine_extents": self.refine_extents,
+                "extent_floor": self.extent_floor}
 
     # ------------------------------------------------------------------ data
     def _load_frame(self, ds: Dataset, fid: str, labels_dir: Path | None):
@@ -457,7 +463,8 @@ class BEVDetector:
                         boxes = bev_refine.refine(boxes, ground, f, coef, self.refine_on_ground)
                         if coef_bev is not None:
                             boxes = bev_refine.refine_extents(boxes, ground, ext, coef_bev,
-                                                              size_group(boxes, self.small_area))
+                                                              size_group(boxes, self.small_area),
+                                                              self.extent_floor)
                     preds[fr["id"]] = self._frame_labels(fr, boxes, scores)
                 bar.update(len(batch))
             bar.close()

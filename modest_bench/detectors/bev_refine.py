@@ -187,12 +187,19 @@ def fit_extents(extents: np.ndarray, sizes: np.ndarray, groups: np.ndarray) -> l
     return out
 
 
-def refine_extents(boxes: np.ndarray, ground: np.ndarray, extents: np.ndarray, coef, groups=None) -> np.ndarray:
+def refine_extents(boxes: np.ndarray, ground: np.ndarray, extents: np.ndarray, coef, groups=None,
+                   floor: bool = True) -> np.ndarray:
     """Boxes with length and width from the fitted extents (centre and heading kept);
     unchanged where a box's group has no fit or it has no ground. Sizes stay >= 0.2 m.
 
     ``coef``: :func:`fit_extents`' list, one entry per group (``groups``: each box's, all 0
-    when omitted), or None.
+    when omitted), or None. ``floor``: no side ends shorter than the extent of the box's
+    inner returns along it (:func:`box_features`' ``points_extent``; a box holding fewer
+    than two keeps at least its proposal's size). Why: the fit is unbiased against the
+    labels it learns from, so it hands their shortness on, and in self-training each round's
+    labels are the last round's boxes: they shortened round after round (demo, labels at
+    0-30 m -0.22 m against GT in the seeds, -0.62 m at R10). A box shorter than its own
+    returns is wrong whatever the labels say; the floor stops that compounding.
     """
     out = np.array(boxes, np.float64).reshape(-1, 7)
     if coef is None or not len(out):
@@ -203,8 +210,9 @@ def refine_extents(boxes: np.ndarray, ground: np.ndarray, extents: np.ndarray, c
             continue
         ok = np.isfinite(ground) & (groups == g)
         w = np.asarray(w, np.float64)
-        out[ok, 3] = np.maximum(extents[ok, 0] @ w[0], 0.2)
-        out[ok, 4] = np.maximum(extents[ok, 1] @ w[1], 0.2)
+        for a in (0, 1):
+            size = np.maximum(extents[ok, a] @ w[a], 0.2)
+            out[ok, 3 + a] = np.maximum(size, extents[ok, a, 2]) if floor else size
     return out
 
 
