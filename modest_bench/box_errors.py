@@ -63,15 +63,19 @@ def label_box_errors(data, labels: dict, frames, ranges=RANGES, max_dist: float 
     return out
 
 
+def _range_table(results: dict, first: str, cell) -> str:
+    """Markdown: one row a name of ``results``, one column a range, ``cell(c)`` in each
+    (``-`` where a range holds nothing)."""
+    ranges = list(next(iter(results.values())))
+    lines = [f"| {first} | " + " | ".join(f"{r} m" for r in ranges) + " |", "|---|" + "---|" * len(ranges)]
+    for name, by in results.items():
+        lines.append(f"| {name} | " + " | ".join("-" if c["n"] == 0 else cell(c) for c in by.values()) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def label_box_table(errors: dict, fields=("bottom", "height")) -> str:
     """Markdown: one row a label set, one column a range, ``a / b (n)`` of ``fields``."""
-    ranges = list(next(iter(errors.values())))
-    lines = ["| labels | " + " | ".join(f"{r} m" for r in ranges) + " |", "|---|" + "---|" * len(ranges)]
-    for name, by in errors.items():
-        cells = ["-" if c["n"] == 0 else " / ".join(f"{c[f]:+.2f}" for f in fields) + f" ({c['n']})"
-                 for c in by.values()]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    return _range_table(errors, "labels", lambda c: " / ".join(f"{c[f]:+.2f}" for f in fields) + f" ({c['n']})")
 
 
 def iou_shortfall(data, preds: dict, frames, ranges=RANGES, low: float = 0.25, high: float = 0.5) -> dict:
@@ -111,10 +115,5 @@ def iou_shortfall(data, preds: dict, frames, ranges=RANGES, low: float = 0.25, h
 
 def iou_shortfall_table(shortfall: dict) -> str:
     """Markdown: one row a detector, one column a range, ``reach / size / yaw / centre (n)``."""
-    ranges = list(next(iter(shortfall.values())))
-    lines = ["| method | " + " | ".join(f"{r} m" for r in ranges) + " |", "|---|" + "---|" * len(ranges)]
-    for name, by in shortfall.items():
-        cells = ["-" if c["n"] == 0 else f"{c['reach']:.0f} / {c['size']:.0f} / {c['yaw']:.0f} / {c['centre']:.0f} "
-                 f"({c['n']})" for c in by.values()]
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    return _range_table(shortfall, "method", lambda c: f"{c['reach']:.0f} / {c['size']:.0f} / {c['yaw']:.0f} / "
+                                                       f"{c['centre']:.0f} ({c['n']})")

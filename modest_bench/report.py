@@ -7,13 +7,10 @@ import json
 from pathlib import Path
 
 
-import numpy as np
-
 from .box_errors import iou_shortfall, iou_shortfall_table, label_box_errors, label_box_table
 from .dataset import Dataset
 from .evaluation.tables import table_rows
 from .io_utils import write_json, write_text
-from .kitti import read_labels
 
 
 def _markdown(result: dict, kind: str, iou: str, first: str) -> str:

@@ -7,7 +7,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
 from shapely.geometry import Polygon
 
 from modest_bench.box_errors import iou_shortfall, iou_shortfall_table, label_box_errors, label_box_table
