@@ -43,6 +43,23 @@ def test_ground_and_inner_points_match_brute_force():
     assert math.isnan(br.PointFrame(np.zeros((0, 3))).ground(box))
 
 
+def test_inner_points_reach_the_corners_of_the_grown_footprint():
+    # returns just inside the margin at each corner of a square box lie farther from its
+    # centre than half its diagonal plus the margin: they must count as inner returns
+    rng = np.random.default_rng(1)
+    pts, _ = _scene(rng)
+    box = np.array([20.0, -5.0, -1.0, 2.0, 2.0, 1.4, 0.3])
+    c, s = math.cos(box[6]), math.sin(box[6])
+    reach = box[3] / 2 + 0.9 * br.INNER_MARGIN
+    corners = np.array([(du * reach, dv * reach) for du in (-1, 1) for dv in (-1, 1)])
+    xy = box[:2] + np.column_stack([corners[:, 0] * c - corners[:, 1] * s, corners[:, 0] * s + corners[:, 1] * c])
+    far = np.hypot(*(xy - box[:2]).T)
+    assert (far > 0.5 * math.hypot(box[3], box[4]) + br.INNER_MARGIN).all()  # the case at stake
+    pf = br.PointFrame(np.vstack([pts, np.column_stack([xy, np.full(4, -1.0)])]))
+    u, v, z = pf.inner(box, pf.ground(box))
+    assert len(u) == 4 and np.allclose(np.sort(np.abs(u)), reach) and np.allclose(np.abs(v), reach)
+
+
 def test_ground_plane_follows_a_slope_under_the_objects():
     """A 3 % slope with walls and cars on it: the plane is the road's, not the objects'."""
     rng = np.random.default_rng(3)

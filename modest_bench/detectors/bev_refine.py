@@ -127,7 +127,8 @@ class PointFrame:
         empty = (np.zeros(0), np.zeros(0), np.zeros(0))
         if self.tree is None:
             return empty
-        idx = self.tree.query_ball_point(box[:2], 0.5 * math.hypot(box[3], box[4]) + INNER_MARGIN)
+        # the radius reaches the corners of the footprint grown by the margin on every side
+        idx = self.tree.query_ball_point(box[:2], 0.5 * math.hypot(box[3] + 2 * INNER_MARGIN, box[4] + 2 * INNER_MARGIN))
         if not idx:
             return empty
         p = self.points[np.sort(np.asarray(idx, np.int64))]
