@@ -108,6 +108,9 @@ class PseudoLabels:
     #: None: the floors alone decide
     quota_round: int | None = None
     quota_min_score: float = 0.1
+    #: boxes with a footprint under SMALL_AREA lower than this (m) are no labels (None: no
+    #: height prior, as in the paper)
+    min_height_small: float | None = None
     kind = "pseudo-labels"
 
     def __post_init__(self):
@@ -129,7 +132,10 @@ class PseudoLabels:
         return cls(pp_filter=bool(pp_filter), **options)
 
     def config(self, prev_pred_train_hash: str | None = None) -> dict:
-        return {"kind": self.kind, **dataclasses.asdict(self), "pred_train": prev_pred_train_hash}
+        fields = dataclasses.asdict(self)
+        if fields["min_height_small"] is None:  # absent, so workspaces from before it stay valid
+            del fields["min_height_small"]
+        return {"kind": self.kind, **fields, "pred_train": prev_pred_train_hash}
 
     def make(self, ctx, r: int, out: Path, pred_dir: Path | None = None) -> None:
         from .dataset import Dataset
@@ -149,7 +155,7 @@ class PseudoLabels:
                              min_score=self.min_score, fov=self.fov, workers=ctx.workers, executor=ctx.executor,
                              ray_address=ctx.ray_address, overwrite=True, progress=ctx.progress,
                              min_score_small=self.min_score_small, quota=quota,
-                             quota_min_score=self.quota_min_score)
+                             quota_min_score=self.quota_min_score, min_height_small=self.min_height_small)
 
 
 def label_source_from_config(cfg: dict):

@@ -3,6 +3,9 @@
 A detector's predictions on the train split become the next round's training labels
 after three filters, per frame:
 
+0. (``min_height_small``, off by default) a box with a footprint under :data:`SMALL_AREA`
+   and a height under ``min_height_small`` is dropped: the people and bicycles that move
+   stand taller than the bins, cones and parked bicycles that are also gone the next day;
 1. a box that holds no point of the frame's scan is dropped (nothing to learn from);
 2. with the PP filter (MODEST), a box is dropped when the ``percentile``-th percentile
    (alpha = 20) of the PP scores of its points exceeds ``gamma`` (0.7): most of it is
@@ -190,7 +193,7 @@ def pseudo_label_keep(points, boxes, pp=None, percentile: float = 20.0, gamma: f
 # ----------------------------------------------------------------------------- per frame
 def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.0, gamma: float = 0.7,
                  nms_iou: float = 0.1, min_score: float = 0.0, fast: bool = True, image_size=None,
-                 min_score_small: float | None = None, cell_floors=None):
+                 min_score_small: float | None = None, cell_floors=None, min_height_small: float | None = None):
     """Filter one frame's predictions.
 
     Parameters
@@ -209,17 +212,22 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
     cell_floors : ndarray of shape (:data:`N_CELLS`,) or None
         The score floor of each quota cell (:func:`quota_cells`), instead of ``min_score``
         and ``min_score_small``.
+    min_height_small : float or None
+        Drop boxes with a footprint under :data:`SMALL_AREA` lower than this (m), before
+        NMS (None: no height prior).
 
     Returns
     -------
     kept : Labels
         Type ``Dynamic``, no score, input order.
     stats : dict
-        ``boxes``, ``low_score``, ``empty_or_pp`` (dropped by 1-2), ``nms``, ``fov``, ``kept``.
+        ``boxes``, ``low_score``, ``short_small``, ``empty_or_pp`` (dropped by 1-2), ``nms``,
+        ``fov``, ``kept``.
     """
     if cell_floors is None:
         cell_floors = cell_floors_of(min_score, min_score_small)
-    idx, stats = _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, image_size, cell_floors)
+    idx, stats = _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, image_size, cell_floors,
+                             min_height_small)
     return _as_pseudo_labels(labels, idx), stats
 
 
@@ -230,11 +238,12 @@ def _as_pseudo_labels(labels: Labels, idx) -> Labels:
     return dataclasses.replace(labels.subset(idx), score=None).with_type(DYNAMIC)
 
 
-def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, image_size, cell_floors):
+def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, image_size, cell_floors,
+                min_height_small=None):
     """:func:`filter_frame`'s decision, ``cell_floors`` a floor per quota cell: (sorted
     indices of the kept boxes, stats)."""
     n = len(labels)
-    stats = {"boxes": n, "low_score": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
+    stats = {"boxes": n, "low_score": 0, "short_small": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
     if n == 0:
         return np.zeros(0, np.int64), stats
     if labels.score is None:  # unscored boxes: no score cut, NMS keeps file order
@@ -243,6 +252,10 @@ def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, ima
         floor = np.asarray(cell_floors, np.float64)[quota_cells(labels)]
         scores, alive = labels.score, labels.score >= floor
     stats["low_score"] = int((~alive).sum())
+    if min_height_small is not None:
+        short = (labels.dims[:, 1] * labels.dims[:, 2] < SMALL_AREA) & (labels.dims[:, 0] < min_height_small)
+        stats["short_small"] = int((alive & short).sum())
+        alive = alive & ~short
     boxes = labels_to_lidar(labels, calib)
     decide = pseudo_label_keep if fast else pseudo_label_keep_reference
     idx = np.flatnonzero(alive)
@@ -261,7 +274,7 @@ def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, ima
 
 
 def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percentile: float,
-                gamma: float, nms_iou: float, fast: bool, fov: bool, cell_floors: tuple, fid: str):
+                gamma: float, nms_iou: float, fast: bool, fov: bool, min_height_small, cell_floors: tuple, fid: str):
     """Worker: (frame, label text, stats, (scores, quota cells) of the kept boxes or None)."""
     data = Dataset(root)
     labels = read_labels(Path(pred_dir) / f"{fid}.txt")
@@ -274,7 +287,7 @@ def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percen
         pp = load_pp_score(root, fid)
     image_size = data.image_size(fid) if fov else None
     idx, stats = _kept_index(labels, pts, data.calib(fid), pp, percentile, gamma, nms_iou, fast, image_size,
-                             cell_floors)
+                             cell_floors, min_height_small)
     stats["pp_filtered"] = pp is not None
     kept = _as_pseudo_labels(labels, idx)
     scored = None if labels.score is None else (labels.score[idx], quota_cells(labels.subset(idx)))
@@ -321,7 +334,7 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                             min_score: float = 0.0, workers: int | None = None, executor: str = "local",
                             ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
                             progress: bool = True, fov: bool = True, min_score_small: float | None = None,
-                            quota=None, quota_min_score: float = 0.1) -> dict:
+                            quota=None, quota_min_score: float = 0.1, min_height_small: float | None = None) -> dict:
     """:func:`filter_pseudo_labels`, returning ``{"out": Path, "frames": n, "totals": {...},
     "without_pp": [frames that had no PP score], "cell_floors": [...] or None}`` for reports."""
     owner = "filter_pseudo_labels"
@@ -342,6 +355,9 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
         quota = q.astype(np.int64)
     check_param("quota_min_score", quota_min_score,
                 isinstance(quota_min_score, num) and math.isfinite(quota_min_score), "a finite float", owner)
+    check_param("min_height_small", min_height_small,
+                min_height_small is None or (isinstance(min_height_small, num) and math.isfinite(min_height_small)
+                                             and min_height_small >= 0), "None or a float >= 0", owner)
     ds = Dataset(data)
     pred_dir, out_dir = Path(pred_dir), Path(out_dir)
     if not pred_dir.is_dir():
@@ -367,7 +383,8 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                             f"--data {ds.root}, or disable the PP filter)")
         no_pp = frozenset(manifest.get("skipped", {}))
     run = partial(_filter_one, str(ds.root), str(pred_dir), bool(use_pp), no_pp, float(percentile),
-                  float(gamma), float(nms_iou), bool(fast), bool(fov))
+                  float(gamma), float(nms_iou), bool(fast), bool(fov),
+                  None if min_height_small is None else float(min_height_small))
     floors = cell_floors_of(min_score, min_score_small)
     reported = None
     if quota is not None:
@@ -383,7 +400,7 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
         floors = reported = quota_floors(scores, cells, quota, floors, float(quota_min_score))
     results = map_frames(partial(run, tuple(float(f) for f in floors)), ids, workers=workers,
                          executor=executor, ray_address=ray_address, desc="pseudo-labels", progress=progress)
-    totals = {"boxes": 0, "low_score": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
+    totals = {"boxes": 0, "low_score": 0, "short_small": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
     without = []
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         for fid, text, stats, _ in results:
@@ -401,7 +418,7 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
                          min_score: float = 0.0, workers: int | None = None, executor: str = "local",
                          ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
                          progress: bool = True, fov: bool = True, min_score_small: float | None = None,
-                         quota=None, quota_min_score: float = 0.1) -> Path:
+                         quota=None, quota_min_score: float = 0.1, min_height_small: float | None = None) -> Path:
     """Turn a prediction folder into the next round's pseudo-labels.
 
     Parameters
@@ -437,6 +454,12 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
         each round, far ones first.
     quota_min_score : float
         The lowest floor a quota may bring a cell to.
+    min_height_small : float or None
+        Drop boxes with a footprint under :data:`SMALL_AREA` lower than this (m) before NMS:
+        a prior the paper does not use (None, the default). The PP score cannot reject the
+        clutter of the day (bins, cones, barriers, parked bicycles: gone on the next drive
+        like a pedestrian), and small labels on it breed more of it each round; the mobile
+        objects of that footprint stand taller.
     Returns
     -------
     Path
@@ -452,4 +475,5 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
     """
     return run_pseudo_label_filter(data, pred_dir, out_dir, split, use_pp, percentile, gamma, nms_iou,
                                    min_score, workers, executor, ray_address, overwrite, fast,
-                                   progress, fov, min_score_small, quota, quota_min_score)["out"]
+                                   progress, fov, min_score_small, quota, quota_min_score,
+                                   min_height_small)["out"]

@@ -299,7 +299,7 @@ def test_filter_frame_scores_and_order():
     scored = lidar_to_labels(boxes, calib, score=[0.4, 0.9, 0.7])
     kept, stats = filter_frame(scored, pts, calib, None, nms_iou=0.1)
     np.testing.assert_array_equal(kept.loc, scored.loc[[1, 2]])  # NMS keeps the 0.9 one, input order
-    assert stats == {"boxes": 3, "low_score": 0, "empty_or_pp": 0, "nms": 1, "fov": 0, "kept": 2}
+    assert stats == {"boxes": 3, "low_score": 0, "short_small": 0, "empty_or_pp": 0, "nms": 1, "fov": 0, "kept": 2}
     kept, stats = filter_frame(scored, pts, calib, None, nms_iou=0.1, min_score=0.8)
     np.testing.assert_array_equal(kept.loc, scored.loc[[1]])
     assert stats["low_score"] == 2
@@ -321,6 +321,65 @@ def test_filter_frame_scores_and_order():
     assert kept.score is None and list(kept.type) == ["Dynamic", "Dynamic"]
 
 
+def test_height_prior_drops_small_low_boxes_before_nms():
+    from test_pp_score import calib_for_world
+
+    calib = calib_for_world()
+    rng = np.random.default_rng(5)
+    # a bin (0.7 x 0.7 x 1.0 m) scored above the pedestrian it overlaps, a pedestrian
+    # (0.6 x 0.6 x 1.7 m) alone, and a low car (4 x 2 x 1.1 m: a footprint past SMALL_AREA)
+    boxes = np.array([[12.0, 1.0, -0.9, 0.7, 0.7, 1.0, 0.0], [12.1, 1.1, -0.6, 0.6, 0.6, 1.7, 0.0],
+                      [25.0, -3.0, 0.0, 0.6, 0.6, 1.75, 0.3], [30.0, 4.0, -0.8, 4.0, 2.0, 1.1, 0.2]])
+    pts = np.concatenate([b[:3] + rng.uniform(-0.2, 0.2, (20, 3)) for b in boxes])
+    labels = lidar_to_labels(boxes, calib, score=[0.9, 0.6, 0.7, 0.8])
+    kept, stats = filter_frame(labels, pts, calib, None, nms_iou=0.1)
+    np.testing.assert_array_equal(kept.loc, labels.loc[[0, 2, 3]])  # without it the bin wins NMS
+    for h in (1.2, 1.0 + 1e-9):
+        kept, stats = filter_frame(labels, pts, calib, None, nms_iou=0.1, min_height_small=h)
+        np.testing.assert_array_equal(kept.loc, labels.loc[[1, 2, 3]])  # the pedestrian is no longer suppressed
+        assert stats["short_small"] == 1 and stats["nms"] == 0 and stats["kept"] == 3
+    kept, stats = filter_frame(labels, pts, calib, None, nms_iou=0.1, min_height_small=1.0)
+    assert stats["short_small"] == 0  # strictly lower than the prior goes
+    kept, stats = filter_frame(labels, pts, calib, None, nms_iou=0.1, min_height_small=1.72)
+    np.testing.assert_array_equal(kept.loc, labels.loc[[2, 3]])
+    assert stats["short_small"] == 2
+    # a box already under its score floor is counted there, not twice
+    kept, stats = filter_frame(labels, pts, calib, None, nms_iou=0.1, min_score=0.95, min_score_small=0.65,
+                               min_height_small=1.2)
+    assert stats["low_score"] == 2 and stats["short_small"] == 1 and stats["kept"] == 1
+
+
+def test_cli_pseudo_labels_height_prior(world_pp, tmp_path, capsys):
+    # per frame: the passing car, and a 1 x 1 m box on its corner (a bin-sized footprint
+    # holding the car's returns) whose height grows frame by frame
+    ds, pred, heights = Dataset(world_pp), tmp_path / "pred", {}
+    for i, fid in enumerate(ds.split("train")):
+        calib = ds.calib(fid)
+        car = labels_to_lidar(ds.labels(fid, "label_full"), calib)[0]
+        c, s_ = math.cos(car[6]), math.sin(car[6])
+        corner = car.copy()
+        corner[:2] += [car[3] / 2 * c - car[4] / 2 * s_, car[3] / 2 * s_ + car[4] / 2 * c]
+        corner[3:5] = 1.0
+        corner[5] = heights[fid] = 1.0 + 0.2 * i
+        write_labels(pred / f"{fid}.txt", lidar_to_labels(np.array([car, corner]), calib, type="Car", score=[0.9, 0.8]))
+    args = ["pseudo-labels", "--data", str(world_pp), "--pred", str(pred), "--workers", "1", "--no-fov-filter"]
+    code, out, err = run_cli(args + ["--out", str(tmp_path / "plain")], capsys)
+    assert code == 0, err
+    n = len(heights)
+    assert f"-> {2 * n} kept" in out and "small and low" not in out  # every corner box holds returns
+    prior = 1.0 + 0.2 * (n // 2) - 0.1
+    code, out, err = run_cli(args + ["--out", str(tmp_path / "prior"), "--min-height-small", str(prior)], capsys)
+    assert code == 0, err
+    low = sum(h < prior for h in heights.values())
+    assert 0 < low < n and f"-> {2 * n - low} kept" in out and f"{low} small and low" in out
+    for fid, h in heights.items():
+        lab = read_labels(tmp_path / "prior" / f"{fid}.txt")
+        assert len(lab) == (2 if h >= prior else 1)
+        assert (lab.dims[:, 1] * lab.dims[:, 2] >= 1.5).sum() == 1  # the car always stays
+    code, out, err = run_cli(args + ["--out", str(tmp_path / "bad"), "--min-height-small", "-1"], capsys)
+    assert code == 2 and "--min-height-small" in err and not (tmp_path / "bad").exists()
+
+
 def test_fov_filter_runs_after_nms():
     """As the authors' combine_labels.py: NMS first, then boxes whose centre is outside the
     image go, so an out-of-view box can still suppress an overlapping in-view one."""
@@ -336,7 +395,7 @@ def test_fov_filter_runs_after_nms():
     pts = np.array([[10, 10.6, 0], [20, 0, 0], [-10, 0, 0]], float)
     kept, stats = filter_frame(labels, pts, calib, image_size=(1920, 1080))
     np.testing.assert_array_equal(kept.loc, labels.loc[[2]])
-    assert stats == {"boxes": 4, "low_score": 0, "empty_or_pp": 0, "nms": 1, "fov": 2, "kept": 1}
+    assert stats == {"boxes": 4, "low_score": 0, "short_small": 0, "empty_or_pp": 0, "nms": 1, "fov": 2, "kept": 1}
     everything, stats = filter_frame(labels, pts, calib)
     np.testing.assert_array_equal(everything.loc, labels.loc[[0, 2, 3]])
     assert stats["fov"] == 0

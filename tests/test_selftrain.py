@@ -278,6 +278,32 @@ def test_min_score_floor_of_pseudo_labels(plugin, scene, seeds, tmp_path):
     assert json.loads((work / "selftrain.json").read_text())["label_source"]["min_score_small"] == 0.95
 
 
+def test_height_prior_drops_small_low_labels(plugin, scene, seeds, tmp_path):
+    """--min-height-small: R1 keeps no small footprint lower than it, every other label; the
+    default (none) leaves the label source's hash as it was before the option existed."""
+    from modest_bench.rounds import PseudoLabels
+
+    def r1(work):
+        return [(float(h), bool(w * l < 1.5)) for p in sorted((work / "round_01" / "labels").glob("*.txt"))
+                for h, w, l in read_labels(p).dims]
+
+    runner = CliRunner()
+    base = ["selftrain", "--data", str(scene), "--seeds", str(seeds), "--detector", "tiny", "--rounds", "1",
+            "--no-pp-filter", "--workers", "1", "--min-score", "0.5"]
+    assert runner.invoke(cli, base + ["--work", str(tmp_path / "plain")]).exit_code == 0
+    plain = r1(tmp_path / "plain")
+    small_h = sorted(h for h, small in plain if small)
+    assert len(small_h) >= 2 and any(not small for _, small in plain)
+    prior = small_h[len(small_h) // 2]  # about half the small labels are lower
+    r = runner.invoke(cli, base + ["--work", str(tmp_path / "prior"), "--min-height-small", str(prior)])
+    assert r.exit_code == 0, r.output
+    want = sorted(x for x in plain if not x[1] or x[0] >= prior)
+    assert sorted(r1(tmp_path / "prior")) == want and len(want) < len(plain)
+    assert json.loads((tmp_path / "prior" / "selftrain.json").read_text())["label_source"]["min_height_small"] == prior
+    assert "min_height_small" not in PseudoLabels().config() and PseudoLabels(min_height_small=1.2).config()[
+        "min_height_small"] == 1.2
+
+
 def test_quota_round_keeps_label_counts(plugin, scene, seeds, tmp_path):
     """The tiny oracle scores 0.9: a floor of 0.95 leaves no R1 label, unless R1 must keep
     the seeds' count in every depth band and footprint group (--quota-round 0), which brings

@@ -26,6 +26,9 @@ from .options import data_option, executor_options, split_option
               help="Drop predictions scoring below this first.")
 @click.option("--min-score-small", type=float, default=None,
               help="The floor for footprints under 1.5 m^2 (people, bicycles) instead of --min-score.")
+@click.option("--min-height-small", type=click.FloatRange(min=0), default=None,
+              help="Drop boxes with a footprint under 1.5 m^2 lower than this (m): a height prior the "
+                   "paper does not use, against the bins, cones and parked bicycles the PP score keeps.")
 @click.option("--quota-from", "quota_from", type=click.Path(exists=True, file_okay=False), default=None,
               help="A label folder (e.g. the seeds): each camera-depth band (0-30, 30-50, 50-80, 80+ m) "
                    "and footprint group keeps at least as many boxes as it holds there, the score floor "
@@ -38,7 +41,7 @@ from .options import data_option, executor_options, split_option
 @executor_options
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
 def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_iou, min_score, min_score_small,
-                  quota_from, quota_min_score, no_fov, workers, executor, ray_address, overwrite):
+                  min_height_small, quota_from, quota_min_score, no_fov, workers, executor, ray_address, overwrite):
     """Drop predicted boxes that hold no point or (MODEST) whose points are mostly
     persistent (PP percentile > gamma), then BEV NMS, then boxes outside the camera view; write Dynamic labels, one file a
     frame of SPLIT."""
@@ -50,11 +53,13 @@ def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_
                                   min_score=min_score, min_score_small=min_score_small, workers=workers,
                                   executor=executor,
                                   ray_address=ray_address, overwrite=overwrite, fov=not no_fov,
-                                  quota=quota, quota_min_score=quota_min_score)
+                                  quota=quota, quota_min_score=quota_min_score, min_height_small=min_height_small)
     t = rep["totals"]
     pp_part = "empty" if no_pp else "empty or persistent"
     click.echo(f"pseudo-labels: {rep['frames']} frames, {t['boxes']} boxes -> {t['kept']} kept "
-               f"({t['low_score']} below min score, {t['empty_or_pp']} {pp_part}, {t['nms']} by NMS, {t['fov']} outside the camera view) "
+               f"({t['low_score']} below min score, "
+               + (f"{t['short_small']} small and low, " if min_height_small is not None else "")
+               + f"{t['empty_or_pp']} {pp_part}, {t['nms']} by NMS, {t['fov']} outside the camera view) "
                f"-> {rep['out']}")
     if rep["cell_floors"] is not None:
         click.echo("quota floors (large / small footprint): " + ", ".join(

@@ -29,6 +29,10 @@ from .train import detector_options
 @click.option("--min-score-small", type=click.FloatRange(0, 1), default=None,
               help="The same for footprints under 1.5 m^2, people and bicycles (default: the detector's "
                    "pseudo_label_min_score_small; bev 0.3; else --min-score).")
+@click.option("--min-height-small", type=click.FloatRange(min=0), default=None,
+              help="Pseudo-labels with a footprint under 1.5 m^2 lower than this (m) are dropped: a "
+                   "height prior the paper does not use, against the bins, cones and parked bicycles "
+                   "that the PP score keeps (default: none).")
 @click.option("--quota-round", type=click.IntRange(min=0), default=None,
               help="From the round after it, each camera-depth band (0-30, 30-50, 50-80, 80+ m) and "
                    "footprint group keeps at least as many pseudo-labels as that round's labels had "
@@ -46,7 +50,7 @@ from .train import detector_options
 @seed_option
 @executor_options
 def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, warm_start, protocol, min_score,
-              min_score_small, quota_round, no_quota, quota_min_score, no_fov, train_scenes, seed, workers, executor,
+              min_score_small, min_height_small, quota_round, no_quota, quota_min_score, no_fov, train_scenes, seed, workers, executor,
               ray_address):
     """Self-train a detector; prints the R0..RK table (also in WORK/summary.md)."""
     from ..selftrain import selftrain as run
@@ -63,6 +67,7 @@ def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, w
               ray_address=ray_address, protocol=protocol,
               filter_options={**({} if min_score is None else {"min_score": min_score}),
                               **({} if min_score_small is None else {"min_score_small": min_score_small}),
+                              **({} if min_height_small is None else {"min_height_small": min_height_small}),
                               **({} if quota_round is None else {"quota_round": quota_round}),
                               **({"quota_round": None} if no_quota else {}),
                               **({} if quota_min_score is None else {"quota_min_score": quota_min_score}),
