@@ -302,6 +302,17 @@ def test_height_prior_drops_small_low_labels(plugin, scene, seeds, tmp_path):
     assert json.loads((tmp_path / "prior" / "selftrain.json").read_text())["label_source"]["min_height_small"] == prior
     assert "min_height_small" not in PseudoLabels().config() and PseudoLabels(min_height_small=1.2).config()[
         "min_height_small"] == 1.2
+    # a detector's pseudo_label_min_height_small is the default (bev sets one), the flag overrides it
+    from modest_bench.detectors.base import get_detector
+
+    det = get_detector("tiny", counter=str(tmp_path / "n"))
+    det.pseudo_label_min_height_small = prior
+    selftrain(scene, tmp_path / "attr", seeds=seeds, detector=det, rounds=1, pp_filter=False, workers=1,
+              progress=False, filter_options={"min_score": 0.5})
+    assert sorted(r1(tmp_path / "attr")) == want
+    selftrain(scene, tmp_path / "off", seeds=seeds, detector=det, rounds=1, pp_filter=False, workers=1,
+              progress=False, filter_options={"min_score": 0.5, "min_height_small": 0.0})
+    assert sorted(r1(tmp_path / "off")) == sorted(plain)
 
 
 def test_quota_round_keeps_label_counts(plugin, scene, seeds, tmp_path):

@@ -32,7 +32,8 @@ from .train import detector_options
 @click.option("--min-height-small", type=click.FloatRange(min=0), default=None,
               help="Pseudo-labels with a footprint under 1.5 m^2 lower than this (m) are dropped: a "
                    "height prior the paper does not use, against the bins, cones and parked bicycles "
-                   "that the PP score keeps (default: none).")
+                   "that the PP score keeps (default: the detector's pseudo_label_min_height_small; "
+                   "bev 1.2; else none; 0 turns it off).")
 @click.option("--quota-round", type=click.IntRange(min=0), default=None,
               help="From the round after it, each camera-depth band (0-30, 30-50, 50-80, 80+ m) and "
                    "footprint group keeps at least as many pseudo-labels as that round's labels had "

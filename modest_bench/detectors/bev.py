@@ -177,6 +177,14 @@ class BEVDetector:
     #: 1,086 -> 609, recall at 50-80 m 12.2 -> 1.0 %). Keeping the seeds' count instead
     #: (quota_round 0) keeps their precision too (58-60 % against R1's 70 %).
     pseudo_label_quota_round = 1
+    #: small footprints lower than this (m) are no pseudo-labels
+    #: (:func:`~modest_bench.reference.pseudo_labels.filter_pseudo_labels`): the PP score keeps
+    #: the clutter of the day, which this detector's small heatmap otherwise learns round by
+    #: round. Demo world, from one R0, R3 (AP_BEV / AP_3D @ 0.25 and @ 0.5; labels' precision /
+    #: recall at BEV IoU 0.25): without it 41.4 / 37.6 and 18.5 / 14.7, labels 69.8 / 31.6;
+    #: 1.2: 44.1 / 41.0 and 20.1 / 15.5, labels 76.8 / 31.7 (small false labels at 0-30 m in
+    #: R2: 63 -> 17, small true ones 20 -> 24).
+    pseudo_label_min_height_small = 1.2
 
     def __init__(self, epochs: int = 8, batch_size: int = 4, lr: float = 3e-3, weight_decay: float = 1e-4,
                  cell: float = 0.5, stride: int = 2, x_range=(0.0, 84.0), y_range=(-48.0, 48.0),
