@@ -1,7 +1,7 @@
 """Pseudo-label filtering between self-training rounds (MODEST, Sec. 3.3).
 
 A detector's predictions on the train split become the next round's training labels
-after three filters, per frame:
+after these filters, per frame:
 
 0. (``min_height_small``, off by default) a box with a footprint under :data:`SMALL_AREA`
    and a height under ``min_height_small`` is dropped: the people and bicycles that move
