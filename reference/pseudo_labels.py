@@ -59,12 +59,20 @@ SMALL_AREA = 1.5
 QUOTA_BANDS = (30.0, 50.0, 80.0)
 
 
+#: what :func:`filter_frame` counts per frame (and the run totals per split)
+STAT_KEYS = ("boxes", "low_score", "short_small", "empty_or_pp", "nms", "fov", "kept")
+
+
+def is_small(labels: Labels) -> np.ndarray:
+    """Whether each box's footprint is under :data:`SMALL_AREA` (people, bicycles)."""
+    return labels.dims[:, 1] * labels.dims[:, 2] < SMALL_AREA
+
+
 def quota_cells(labels: Labels) -> np.ndarray:
     """Each box's quota cell, ``2 * band + small``: its camera-depth band (:data:`QUOTA_BANDS`,
     0 nearest) and whether its footprint is under :data:`SMALL_AREA`."""
     band = np.searchsorted(np.asarray(QUOTA_BANDS), labels.loc[:, 2], side="right")
-    small = labels.dims[:, 1] * labels.dims[:, 2] < SMALL_AREA
-    return 2 * band + small.astype(np.int64)
+    return 2 * band + is_small(labels).astype(np.int64)
 
 
 #: number of quota cells
@@ -243,7 +251,7 @@ def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, ima
     """:func:`filter_frame`'s decision, ``cell_floors`` a floor per quota cell: (sorted
     indices of the kept boxes, stats)."""
     n = len(labels)
-    stats = {"boxes": n, "low_score": 0, "short_small": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
+    stats = {**dict.fromkeys(STAT_KEYS, 0), "boxes": n}
     if n == 0:
         return np.zeros(0, np.int64), stats
     if labels.score is None:  # unscored boxes: no score cut, NMS keeps file order
@@ -253,7 +261,7 @@ def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, ima
         scores, alive = labels.score, labels.score >= floor
     stats["low_score"] = int((~alive).sum())
     if min_height_small is not None:
-        short = (labels.dims[:, 1] * labels.dims[:, 2] < SMALL_AREA) & (labels.dims[:, 0] < min_height_small)
+        short = is_small(labels) & (labels.dims[:, 0] < min_height_small)
         stats["short_small"] = int((alive & short).sum())
         alive = alive & ~short
     boxes = labels_to_lidar(labels, calib)
@@ -400,7 +408,7 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
         floors = reported = quota_floors(scores, cells, quota, floors, float(quota_min_score))
     results = map_frames(partial(run, tuple(float(f) for f in floors)), ids, workers=workers,
                          executor=executor, ray_address=ray_address, desc="pseudo-labels", progress=progress)
-    totals = {"boxes": 0, "low_score": 0, "short_small": 0, "empty_or_pp": 0, "nms": 0, "fov": 0, "kept": 0}
+    totals = dict.fromkeys(STAT_KEYS, 0)
     without = []
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         for fid, text, stats, _ in results:
