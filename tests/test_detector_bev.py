@@ -374,6 +374,51 @@ def test_device_option():
         get_detector("bev", device="gpu")
 
 
+def _view_frame(tmp_path, rule):
+    """A frame's detector inputs on a dataset whose meta names ``rule`` as label_2's (None: none)."""
+    import json
+
+    from modest_bench.dataset import Dataset
+    from test_detector_scene import IMAGE_SIZE, scene_calib
+
+    root = build_scene_data(tmp_path / "view", n_train=1, n_test=1)
+    meta = json.loads((root / "meta.json").read_text())
+    if rule is not None:
+        meta["label_2_rule"] = rule
+    (root / "meta.json").write_text(json.dumps(meta))
+    return Dataset(root), {"calib": scene_calib(), "image_size": IMAGE_SIZE}
+
+
+@pytest.mark.parametrize("data_rule, option, kept", [
+    ("corners-all", "label_2", {20, 8}), (None, "label_2", {20}),
+    ("corners-all", "centre", {20}), (None, "corners-front", {20, 8})])
+def test_view_rule_keeps_what_label_2_keeps(tmp_path, data_rule, option, kept):
+    # a car in front; one beside the camera whose centre projects 4 degrees outside the
+    # image (half-angle 42.4 deg) while its front corners are inside it; one far outside
+    boxes = np.array([[20.0, 0.0, -1.0, 4.5, 1.9, 1.6, 0.0],
+                      [8.0, 8.5, -1.0, 4.5, 1.9, 1.6, 0.0],
+                      [5.0, 20.0, -1.0, 4.5, 1.9, 1.6, 0.0]])
+    assert math.degrees(math.atan2(8.5, 8.0)) > math.degrees(math.atan2(640, 700)) > \
+        math.degrees(math.atan2(8.5 - 0.95, 8.0 + 2.25))
+    det = get_detector("bev", fov_rule=option, **FAST)
+    ds, fr = _view_frame(tmp_path, data_rule)
+    fr["fov_rule"] = det._data_fov_rule(ds)
+    heat, reg, _ = make_targets(boxes, det.grid, small_area=det.small_area, heading=det.heading)
+    out, scores = det._frame_boxes(fr, heat, reg, heat == 1.0)
+    assert {int(round(x)) for x in out[:, 0]} == kept and np.all(scores == 1.0)
+    assert det.config()["fov_rule"] == option
+
+
+def test_view_rule_errors(tmp_path):
+    from modest_bench.errors import DataError
+
+    with pytest.raises(ConfigError, match="'fov_rule' parameter of the bev detector"):
+        get_detector("bev", fov_rule="center")
+    ds, _ = _view_frame(tmp_path, "corners-most")
+    with pytest.raises(DataError, match=r"meta\.json: unknown label_2_rule 'corners-most'"):
+        get_detector("bev", **FAST)._data_fov_rule(ds)
+
+
 # ----------------------------------------------------------------------------- bad input
 def test_bad_options_are_config_errors():
     with pytest.raises(ConfigError, match="'epochs' parameter of the bev detector"):

@@ -22,7 +22,8 @@ from tqdm.auto import tqdm
 
 from ..dataset import Dataset
 from ..errors import ConfigError, ContractError, DataError, check_param
-from ..geometry import in_camera_fov, labels_to_lidar, lidar_to_labels
+from ..converters import fov
+from ..geometry import labels_to_lidar, lidar_to_labels
 from ..io_utils import write_bytes, write_json
 from ..kitti import read_labels
 from .base import rotated_nms, write_prediction_dir
@@ -43,6 +44,8 @@ def _import_torch():
 
 
 DEVICES = ("auto", "cpu", "cuda")
+#: which boxes are in view (:attr:`BEVDetector.fov_rule`)
+FOV_RULES = ("label_2", *fov.RULES)
 
 
 def resolve_device(device: str) -> str:
@@ -120,8 +123,15 @@ class BEVDetector:
     score_threshold, nms_iou, max_objects :
         Decoding: minimum peak score, rotated BEV NMS IoU, peaks kept per frame.
     fov_filter : bool
-        Keep only boxes whose centre projects into the front image (where labels exist),
-        and ignore the loss outside that view.
+        Keep only boxes in the front camera's view (where labels exist, ``fov_rule``), and
+        ignore the loss outside that view.
+    fov_rule : str
+        Which boxes are in view: ``label_2`` (default), the rule the data's ``label_2`` kept
+        its boxes by (``label_2_rule`` in ``meta.json``; ``centre`` when it names none), so
+        the detector answers for every object the benchmark holds; or one of
+        :data:`~modest_bench.converters.fov.RULES`. With ``centre`` (the seeds' and
+        pseudo-labels' rule) the objects at the image's edge whose centre lies outside it,
+        15 % of the demo world's test objects at 0-30 m, can never be found.
     min_radius : int
         Smallest heatmap Gaussian radius, head cells.
     small_area : float
@@ -191,7 +201,7 @@ class BEVDetector:
                  z_range=(-3.0, 1.0), z_slices: int = 4, widths=(16, 24, 48), threads: int = 2,
                  augment: bool = True, rot_range: float = math.pi / 12, scale_range=(0.95, 1.05),
                  score_threshold: float = 0.05, nms_iou: float = 0.1, max_objects: int = 100,
-                 fov_filter: bool = True, min_radius: int = 1, reg_radius: int = 1, small_area: float = 1.5,
+                 fov_filter: bool = True, fov_rule: str = "label_2", min_radius: int = 1, reg_radius: int = 1, small_area: float = 1.5,
                  heading: str = "axis",
                  refine: bool = True, refine_frames: int = 120, refine_on_ground: bool = True,
                  refine_extents: bool = True, extent_floor: bool = True,
@@ -227,6 +237,8 @@ class BEVDetector:
         self.augment, self.rot_range, self.scale_range = bool(augment), float(rot_range), scale_range
         self.score_threshold, self.nms_iou, self.max_objects = float(score_threshold), float(nms_iou), max_objects
         self.fov_filter, self.min_radius, self.progress = bool(fov_filter), min_radius, bool(progress)
+        check_param("fov_rule", fov_rule, fov_rule in FOV_RULES, " or ".join(FOV_RULES), OWNER)
+        self.fov_rule = fov_rule
         check_param("small_area", small_area, isinstance(small_area, (int, float)) and 0 <= small_area <= 20,
                     "a float in [0, 20] (m^2; 0: one heatmap)", OWNER)
         self.reg_radius, self.small_area = reg_radius, float(small_area)
@@ -252,6 +264,7 @@ class BEVDetector:
                 "threads": self.threads, "augment": self.augment, "rot_range": self.rot_range,
                 "scale_range": list(self.scale_range), "score_threshold": self.score_threshold,
                 "nms_iou": self.nms_iou, "max_objects": self.max_objects, "fov_filter": self.fov_filter,
+                "fov_rule": self.fov_rule,
                 "min_radius": self.min_radius, "reg_radius": self.reg_radius, "small_area": self.small_area,
                 "heading": self.heading,
                 "refine": self.refine, "refine_frames": self.refine_frames,
@@ -279,7 +292,15 @@ class BEVDetector:
             labels = labels.subset(labels.type != "DontCare")
             boxes = labels_to_lidar(labels, calib)
         return {"id": fid, "points": np.ascontiguousarray(pts[keep, :3]), "boxes": boxes,
-                "calib": calib, "image_size": image_size}
+                "calib": calib, "image_size": image_size, "fov_rule": self._data_fov_rule(ds)}
+
+    def _data_fov_rule(self, ds: Dataset) -> str:
+        if self.fov_rule != "label_2":
+            return self.fov_rule
+        rule = ds.meta.get("label_2_rule", "centre")
+        if rule not in fov.RULES:
+            raise DataError(f"{ds.root / 'meta.json'}: unknown label_2_rule {rule!r}; one of {', '.join(fov.RULES)}")
+        return rule
 
     def _sample(self, fr: dict, rng: np.random.Generator | None):
         g = self.grid
@@ -482,7 +503,7 @@ class BEVDetector:
         """First-stage boxes of one frame: peaks decoded, kept in the camera's view, NMS."""
         boxes, scores = decode(heat, reg, pk, self.grid, self.score_threshold, self.max_objects, self.heading)
         if self.fov_filter and fr["image_size"] is not None and len(boxes):
-            keep = in_camera_fov(boxes, fr["calib"], fr["image_size"])
+            keep = fov.label_2_mask(boxes, fr["calib"], fr["image_size"], fr["fov_rule"])
             boxes, scores = boxes[keep], scores[keep]
         if len(boxes):
             keep = rotated_nms(boxes[:, [0, 1, 3, 4, 6]], scores, self.nms_iou)
