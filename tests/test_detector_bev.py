@@ -149,6 +149,50 @@ def test_neighbour_cells_regress_the_same_box():
     assert mask[8, 36] == 0 and mask[13, 37] == 0
 
 
+def _box_points(box, n, rng):
+    """``n`` points uniformly inside a LiDAR box."""
+    x, y, z, l, w, h, yaw = box
+    u = rng.uniform(-0.5, 0.5, (n, 3)) * np.array([l, w, h])
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.column_stack([x + u[:, 0] * c - u[:, 1] * s, y + u[:, 0] * s + u[:, 1] * c, z + u[:, 2]])
+
+
+def test_gt_sampling_pastes_what_fits_and_clears_its_place():
+    from scipy.spatial import cKDTree
+
+    from modest_bench.detectors.bev_data import object_database, paste_objects
+
+    rng = np.random.default_rng(3)
+    scene_box = np.array([[12.0, 0.0, -1.0, 4.4, 1.9, 1.6, 0.2]])
+    ground = np.column_stack([rng.uniform(0, 40, 3000), rng.uniform(-15, 15, 3000), np.full(3000, -1.8)])
+    scene = np.vstack([ground, _box_points(scene_box[0], 60, rng)])
+    # another frame: one object that overlaps the scene's box, two that overlap each other,
+    # one free, one with too few points to be in the database
+    far = [[12.5, 0.5, -1.0, 4.0, 1.8, 1.5, 0.0], [25.0, 8.0, -1.0, 4.0, 1.8, 1.5, 0.0],
+           [26.0, 8.5, -1.0, 4.0, 1.8, 1.5, 1.0], [30.0, -6.0, -1.2, 0.7, 0.7, 1.7, 0.0],
+           [5.0, -10.0, -1.0, 4.0, 1.8, 1.5, 0.0]]
+    counts = [30, 30, 30, 12, 4]
+    other = np.vstack([np.column_stack([rng.uniform(0, 40, 500), rng.uniform(-15, 15, 500), np.full(500, -1.8)])]
+                      + [_box_points(b, n, rng) for b, n in zip(far, counts)])
+    db_boxes, db_points = object_database([{"points": other, "boxes": np.array(far)}])
+    # the 4-point one is out; the two that overlap share some points
+    assert len(db_boxes) == 4 and [len(db_points[i]) for i in (0, 3)] == [30, 12]
+    assert min(len(db_points[i]) for i in (1, 2)) >= 30
+    for tree in (None, cKDTree(scene[:, :2])):
+        pts, boxes = paste_objects(scene, scene_box, db_boxes, db_points, 40, np.random.default_rng(0), tree)
+        np.testing.assert_array_equal(boxes, np.vstack([scene_box, [far[3]]]))
+        # the scene's points in the pedestrian's place are gone, its 12 are added
+        from modest_bench.geometry import points_in_boxes
+
+        gone = points_in_boxes(scene, np.array([far[3]]))[:, 0]
+        assert len(pts) == len(scene) - gone.sum() + 12
+        np.testing.assert_allclose(pts[-12:], db_points[3])
+        assert points_in_boxes(pts, np.array([far[3]]))[:, 0].sum() == 12
+    # a full scene takes nothing
+    pts, boxes = paste_objects(scene, scene_box, db_boxes, db_points, 1, np.random.default_rng(0))
+    assert pts is scene and len(boxes) == 1
+
+
 def test_grid_rejects_bad_spans():
     with pytest.raises(ConfigError, match="x_range"):
         Grid(x_range=(0.0, 81.0), cell=0.5, stride=2)
@@ -253,6 +297,23 @@ def _vertical_error(pred_dir, gt_dir, frames):
                 j = int(np.argmin(d))  # camera y points down: loc is the bottom, loc - h the top
                 err.append(abs(p.loc[i, 1] - g.loc[j, 1]) + abs((p.loc[i, 1] - p.dims[i, 0]) - (g.loc[j, 1] - g.dims[j, 0])))
     return float(np.mean(err)), len(err)
+
+
+def test_gt_sampling_trains_on_pasted_objects(scene):
+    from modest_bench.dataset import Dataset
+    from modest_bench.detectors.bev_data import object_database
+
+    det = get_detector("bev", gt_sampling=12, **FAST)
+    ds = Dataset(scene)
+    samples = [det._load_frame(ds, f, scene / "training" / "label_2") for f in ds.split("train")]
+    database = object_database(samples)
+    assert len(database[0]) > 12
+    fr = samples[0]
+    _, _, _, mask0, _ = det._sample(fr, None, database)  # no augmentation: nothing pasted
+    _, heat, _, mask, _ = det._sample(fr, np.random.default_rng(0), database)
+    assert (mask0 >= 1).sum() == len(fr["boxes"]) < 12
+    # every pasted object that fits is a centre to learn, up to 12 objects in all
+    assert len(fr["boxes"]) < (mask >= 1).sum() <= 12 and (heat == 1.0).sum() == (mask >= 1).sum()
 
 
 def test_second_stage_fits_boxes_to_their_points(scene, trained, tmp_path):

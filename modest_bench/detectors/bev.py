@@ -28,7 +28,8 @@ from ..io_utils import write_bytes, write_json
 from ..kitti import read_labels
 from .base import rotated_nms, write_prediction_dir
 from . import bev_refine
-from .bev_data import HEADINGS, Grid, aug_matrix, augment, bev_features, decode, fov_mask, make_targets, size_group
+from .bev_data import (HEADINGS, Grid, aug_matrix, augment, bev_features, decode, fov_mask, make_targets,
+                       object_database, paste_objects, size_group)
 
 CHECKPOINT_FORMAT = "modest-bench-bev"
 CHECKPOINT_VERSION = 1
@@ -132,6 +133,13 @@ class BEVDetector:
         :data:`~modest_bench.converters.fov.RULES`. With ``centre`` (the seeds' and
         pseudo-labels' rule) the objects at the image's edge whose centre lies outside it,
         15 % of the demo world's test objects at 0-30 m, can never be found.
+    gt_sampling : int
+        OpenPCDet's ``gt_sampling`` (the authors' PointRCNN config: ``Dynamic:40``): each
+        training scene is filled up to this many objects with labelled objects of other
+        frames and their points, where they were seen, those that overlap none
+        (:func:`~.bev_data.paste_objects`); 0 (default): off. On the demo world it did not pay
+        (three rounds from the same seeds, AP_BEV @ 0.25 0-80 m: 40: R0 38.4, R1 42.5; 15:
+        R0 40.3, R1 45.0; off: R0 41.6, R1 45.0).
     min_radius : int
         Smallest heatmap Gaussian radius, head cells.
     small_area : float
@@ -201,7 +209,7 @@ class BEVDetector:
                  z_range=(-3.0, 1.0), z_slices: int = 4, widths=(16, 24, 48), threads: int = 2,
                  augment: bool = True, rot_range: float = math.pi / 12, scale_range=(0.95, 1.05),
                  score_threshold: float = 0.05, nms_iou: float = 0.1, max_objects: int = 100,
-                 fov_filter: bool = True, fov_rule: str = "label_2", min_radius: int = 1, reg_radius: int = 1, small_area: float = 1.5,
+                 fov_filter: bool = True, fov_rule: str = "label_2", gt_sampling: int = 0, min_radius: int = 1, reg_radius: int = 1, small_area: float = 1.5,
                  heading: str = "axis",
                  refine: bool = True, refine_frames: int = 120, refine_on_ground: bool = True,
                  refine_extents: bool = True, extent_floor: bool = True,
@@ -239,6 +247,9 @@ class BEVDetector:
         self.fov_filter, self.min_radius, self.progress = bool(fov_filter), min_radius, bool(progress)
         check_param("fov_rule", fov_rule, fov_rule in FOV_RULES, " or ".join(FOV_RULES), OWNER)
         self.fov_rule = fov_rule
+        check_param("gt_sampling", gt_sampling, isinstance(gt_sampling, int) and not isinstance(gt_sampling, bool)
+                    and gt_sampling >= 0, "an int >= 0", OWNER)
+        self.gt_sampling = gt_sampling
         check_param("small_area", small_area, isinstance(small_area, (int, float)) and 0 <= small_area <= 20,
                     "a float in [0, 20] (m^2; 0: one heatmap)", OWNER)
         self.reg_radius, self.small_area = reg_radius, float(small_area)
@@ -264,7 +275,7 @@ class BEVDetector:
                 "threads": self.threads, "augment": self.augment, "rot_range": self.rot_range,
                 "scale_range": list(self.scale_range), "score_threshold": self.score_threshold,
                 "nms_iou": self.nms_iou, "max_objects": self.max_objects, "fov_filter": self.fov_filter,
-                "fov_rule": self.fov_rule,
+                "fov_rule": self.fov_rule, "gt_sampling": self.gt_sampling,
                 "min_radius": self.min_radius, "reg_radius": self.reg_radius, "small_area": self.small_area,
                 "heading": self.heading,
                 "refine": self.refine, "refine_frames": self.refine_frames,
@@ -302,9 +313,15 @@ class BEVDetector:
             raise DataError(f"{ds.root / 'meta.json'}: unknown label_2_rule {rule!r}; one of {', '.join(fov.RULES)}")
         return rule
 
-    def _sample(self, fr: dict, rng: np.random.Generator | None):
+    def _sample(self, fr: dict, rng: np.random.Generator | None, database=None):
         g = self.grid
         pts, boxes, mat, scale = fr["points"], fr["boxes"], None, 1.0
+        if rng is not None and database is not None and self.gt_sampling:
+            if "tree" not in fr:
+                from scipy.spatial import cKDTree
+
+                fr["tree"] = cKDTree(pts[:, :2])
+            pts, boxes = paste_objects(pts, boxes, *database, self.gt_sampling, rng, fr["tree"])
         if rng is not None:
             flip = bool(rng.random() < 0.5)
             angle = float(rng.uniform(-self.rot_range, self.rot_range))
@@ -343,6 +360,7 @@ class BEVDetector:
         samples = [self._load_frame(ds, fid, labels_dir)
                    for fid in tqdm(frames, desc="bev: load", unit="frame", leave=False, disable=not self.progress)]
         n_boxes = sum(len(s["boxes"]) for s in samples)
+        database = object_database(samples) if self.gt_sampling and self.augment else None
         rng = np.random.default_rng(seed)
         steps_per_epoch = math.ceil(len(samples) / self.batch_size)
         log = []
@@ -368,7 +386,7 @@ class BEVDetector:
                 order = rng.permutation(len(samples))
                 total, count = 0.0, 0
                 for k in range(0, len(order), self.batch_size):
-                    batch = [self._sample(samples[i], rng if self.augment else None)
+                    batch = [self._sample(samples[i], rng if self.augment else None, database)
                              for i in order[k:k + self.batch_size]]
                     feats, heat, reg, mask, weight = (torch.from_numpy(np.stack(a)).to(device) for a in zip(*batch))
                     heat_logits, reg_pred = model(feats)

@@ -309,3 +309,62 @@ def fov_mask(grid: Grid, calib: Calib | None, image_size, matrix: np.ndarray | N
     # a margin of a few pixels' worth of cells: boxes at the image edge still teach
     ok = (depth > 0.1) & (uv[:, 0] >= -0.05 * w) & (uv[:, 0] < 1.05 * w)
     return ok.reshape(hx, hy).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- gt sampling
+def object_database(samples, min_points: int = 5):
+    """The labelled boxes of the training frames with the points inside them, what
+    :func:`paste_objects` draws from (OpenPCDet's GT database with ``filter_by_min_points``):
+    ``(boxes (K, 7), [points (k_i, 3)])``, LiDAR frame, where each object was seen."""
+    from ..geometry import points_in_boxes
+
+    boxes, points = [], []
+    for s in samples:
+        b = s["boxes"]
+        if b is None or not len(b):
+            continue
+        inside = points_in_boxes(s["points"], b)
+        for j in range(len(b)):
+            p = s["points"][inside[:, j], :3]
+            if len(p) >= min_points:
+                boxes.append(np.asarray(b[j], np.float64))
+                points.append(np.asarray(p, np.float32))
+    return np.array(boxes, np.float64).reshape(-1, 7), points
+
+
+def paste_objects(points, boxes, db_boxes, db_points, total: int, rng: np.random.Generator, tree=None):
+    """OpenPCDet's ``gt_sampling`` with ``LIMIT_WHOLE_SCENE``: draw ``total - len(boxes)``
+    database objects without replacement, drop every drawn one whose footprint overlaps a
+    box of the scene or another drawn one, remove the scene's points inside those kept and
+    add theirs, each where it was seen (no road plane). Returns new ``(points, boxes)``.
+
+    ``tree``: a :class:`scipy.spatial.cKDTree` of the scene's x-y, to find the points to
+    remove without testing every point against every box."""
+    from ..geometry import points_in_boxes
+    from ..iou import bev_iou
+
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 7)
+    n = min(int(total) - len(boxes), len(db_boxes))
+    if n <= 0:
+        return points, boxes
+    pick = rng.choice(len(db_boxes), size=n, replace=False)
+    cand = db_boxes[pick]
+    bev = cand[:, [0, 1, 3, 4, 6]]
+    with_scene = (bev_iou(bev, boxes[:, [0, 1, 3, 4, 6]]).max(axis=1) if len(boxes) else np.zeros(n))
+    among = bev_iou(bev, bev)
+    np.fill_diagonal(among, 0.0)
+    ok = (with_scene + among.max(axis=1)) == 0
+    if not ok.any():
+        return points, boxes
+    pick, cand = pick[ok], cand[ok]
+    if tree is None:
+        near = np.arange(len(points))
+    else:
+        radius = 0.5 * np.hypot(cand[:, 3], cand[:, 4]) + 1e-6
+        near = np.unique(np.concatenate([np.asarray(i, np.int64) for i in
+                                         tree.query_ball_point(cand[:, :2], radius)] + [np.zeros(0, np.int64)]))
+    drop = np.zeros(len(points), bool)
+    if len(near):
+        drop[near[points_in_boxes(points[near], cand).any(axis=1)]] = True
+    pasted = [points[~drop, :3]] + [db_points[i] for i in pick]
+    return np.vstack(pasted).astype(points.dtype, copy=False), np.vstack([boxes, cand])
