@@ -275,12 +275,14 @@ class BEVDetector:
                 "threads": self.threads, "augment": self.augment, "rot_range": self.rot_range,
                 "scale_range": list(self.scale_range), "score_threshold": self.score_threshold,
                 "nms_iou": self.nms_iou, "max_objects": self.max_objects, "fov_filter": self.fov_filter,
-                "fov_rule": self.fov_rule, "gt_sampling": self.gt_sampling,
+                "fov_rule": self.fov_rule,
                 "min_radius": self.min_radius, "reg_radius": self.reg_radius, "small_area": self.small_area,
                 "heading": self.heading,
                 "refine": self.refine, "refine_frames": self.refine_frames,
                 "refine_on_ground": self.refine_on_ground, "refine_extents": self.refine_extents,
-                "extent_floor": self.extent_floor}
+                "extent_floor": self.extent_floor,
+                # only when on, so the checkpoints and workspaces from before it stay valid
+                **({"gt_sampling": self.gt_sampling} if self.gt_sampling else {})}
 
     # ------------------------------------------------------------------ data
     def _load_frame(self, ds: Dataset, fid: str, labels_dir: Path | None):
