@@ -111,9 +111,14 @@ class PseudoLabels:
     #: boxes with a footprint under SMALL_AREA lower than this (m) are no labels (None: no
     #: height prior, as in the paper)
     min_height_small: float | None = None
+    #: far car-wide labels shorter than the near ones' median length get it (False: as in
+    #: the paper)
+    length_prior: bool = False
     kind = "pseudo-labels"
 
     def __post_init__(self):
+        if not isinstance(self.length_prior, bool):
+            raise ConfigError(f"pseudo-label length_prior must be True or False. Got {self.length_prior!r} instead.")
         q = self.quota_round
         if q is not None and (isinstance(q, bool) or not isinstance(q, int) or q < 0):
             raise ConfigError(f"pseudo-label quota_round must be None or an int >= 0. Got {q!r} instead.")
@@ -135,6 +140,8 @@ class PseudoLabels:
         fields = dataclasses.asdict(self)
         if fields["min_height_small"] is None:  # absent, so workspaces from before it stay valid
             del fields["min_height_small"]
+        if not fields["length_prior"]:
+            del fields["length_prior"]
         return {"kind": self.kind, **fields, "pred_train": prev_pred_train_hash}
 
     def make(self, ctx, r: int, out: Path, pred_dir: Path | None = None) -> None:
@@ -155,7 +162,8 @@ class PseudoLabels:
                              min_score=self.min_score, fov=self.fov, workers=ctx.workers, executor=ctx.executor,
                              ray_address=ctx.ray_address, overwrite=True, progress=ctx.progress,
                              min_score_small=self.min_score_small, quota=quota,
-                             quota_min_score=self.quota_min_score, min_height_small=self.min_height_small)
+                             quota_min_score=self.quota_min_score, min_height_small=self.min_height_small,
+                             length_prior=self.length_prior)
 
 
 def label_source_from_config(cfg: dict):

@@ -15,6 +15,11 @@ after these filters, per frame:
    image, in front of the camera, is dropped -- after NMS, as the authors'
    ``combine_labels.py`` does with ``fov_only=True``, so that a detector trained on the
    whole scan hands on the same camera-view labels the seeds are.
+5. (``length_prior``, off by default; over the whole split) a car-wide box
+   (:data:`LENGTH_PRIOR_MIN_WIDTH`) at camera depth :data:`LENGTH_PRIOR_FROM` or more that
+   is shorter than the median length of the car-wide boxes nearer than that is given that
+   length, its end nearer the camera kept (:func:`apply_length_prior`): a far car shows the
+   LiDAR its near face only, so its box is fitted and learnt too short.
 
 The per-box decision of 1 and 2 is a pure function with a NumPy reference
 (:func:`pseudo_label_keep_reference`: :func:`~modest_bench.geometry.points_in_boxes`
@@ -45,18 +50,25 @@ from modest_bench.executors import map_frames
 from modest_bench.geometry import in_camera_fov, labels_to_lidar, points_in_boxes
 from modest_bench.io_utils import atomic_dir, check_replaceable
 from modest_bench.iou import nms_bev
-from modest_bench.kitti import DYNAMIC, Labels, read_labels
+from modest_bench.kitti import DYNAMIC, Labels, parse_label_lines, read_labels
 
 from .pp_score import load_pp_score, read_manifest
 
 __all__ = ["pseudo_label_keep_reference", "pseudo_label_keep", "filter_frame", "filter_pseudo_labels",
-           "run_pseudo_label_filter", "quota_cells", "cell_floors_of", "quota_band_names", "label_quota", "quota_floors"]
+           "run_pseudo_label_filter", "quota_cells", "cell_floors_of", "quota_band_names", "label_quota", "quota_floors",
+           "length_prior_length", "apply_length_prior"]
 
 #: footprint (m^2) under which ``min_score_small`` applies: people and bicycles, the boxes
 #: the ``bev`` detector puts on its second heatmap (its ``small_area``)
 SMALL_AREA = 1.5
 #: camera-depth bands (m) of the label quota: the evaluation's ranges, and what lies past them
 QUOTA_BANDS = (30.0, 50.0, 80.0)
+
+
+#: footprint width (m) from which the length prior takes a box for a car's
+LENGTH_PRIOR_MIN_WIDTH = 1.5
+#: camera depth (m) from which the length prior lengthens boxes; the nearer ones set the length
+LENGTH_PRIOR_FROM = 30.0
 
 
 #: what :func:`filter_frame` counts per frame (and the run totals per split)
@@ -92,6 +104,41 @@ def quota_band_names() -> list[str]:
     """``"0-30"``, ..., ``"80+"``: the bands of :data:`QUOTA_BANDS`, nearest first."""
     edges = (0.0, *QUOTA_BANDS)
     return [f"{lo:g}-{hi:g}" for lo, hi in zip(edges, edges[1:])] + [f"{edges[-1]:g}+"]
+
+
+# ----------------------------------------------------------------------------- length prior
+def _car_wide(labels: Labels) -> np.ndarray:
+    return labels.dims[:, 1] >= LENGTH_PRIOR_MIN_WIDTH
+
+
+def length_prior_length(label_sets) -> float | None:
+    """The median length of the car-wide boxes (:data:`LENGTH_PRIOR_MIN_WIDTH`) nearer than
+    :data:`LENGTH_PRIOR_FROM` over ``label_sets`` (an iterable of :class:`Labels`); None
+    when there are none."""
+    lengths = [ls.dims[_car_wide(ls) & (ls.loc[:, 2] < LENGTH_PRIOR_FROM), 2] for ls in label_sets if len(ls)]
+    lengths = np.concatenate(lengths) if lengths else np.zeros(0)
+    return float(np.median(lengths)) if len(lengths) else None
+
+
+def apply_length_prior(labels: Labels, length: float) -> tuple[Labels, int]:
+    """Give every car-wide box at camera depth >= :data:`LENGTH_PRIOR_FROM` shorter than
+    ``length`` that length, moving its centre along its length axis away from the camera so
+    that its nearer end stays (the face a far car shows the LiDAR). Returns new labels (the
+    input is not modified; 2D fields unchanged) and how many boxes were lengthened."""
+    if not len(labels):
+        return labels, 0
+    grow = _car_wide(labels) & (labels.loc[:, 2] >= LENGTH_PRIOR_FROM) & (labels.dims[:, 2] < length)
+    if not grow.any():
+        return labels, 0
+    loc, dims = labels.loc.copy(), labels.dims.copy()
+    # the length axis of a KITTI box in the camera's x-z plane: (cos ry, -sin ry)
+    ux, uz = np.cos(labels.ry[grow]), -np.sin(labels.ry[grow])
+    away = np.where(ux * loc[grow, 0] + uz * loc[grow, 2] >= 0, 1.0, -1.0)
+    half = (length - dims[grow, 2]) / 2
+    loc[grow, 0] += away * half * ux
+    loc[grow, 2] += away * half * uz
+    dims[grow, 2] = length
+    return dataclasses.replace(labels, loc=loc, dims=dims), int(grow.sum())
 
 
 # ----------------------------------------------------------------------------- decision
@@ -342,9 +389,11 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                             min_score: float = 0.0, workers: int | None = None, executor: str = "local",
                             ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
                             progress: bool = True, fov: bool = True, min_score_small: float | None = None,
-                            quota=None, quota_min_score: float = 0.1, min_height_small: float | None = None) -> dict:
+                            quota=None, quota_min_score: float = 0.1, min_height_small: float | None = None,
+                            length_prior: bool = False) -> dict:
     """:func:`filter_pseudo_labels`, returning ``{"out": Path, "frames": n, "totals": {...},
-    "without_pp": [frames that had no PP score], "cell_floors": [...] or None}`` for reports."""
+    "without_pp": [frames that had no PP score], "cell_floors": [...] or None,
+    "length_prior": {"length": m or None, "lengthened": n} or None}`` for reports."""
     owner = "filter_pseudo_labels"
     num = (int, float)
     check_param("percentile", percentile, isinstance(percentile, num) and 0 <= percentile <= 100,
@@ -408,17 +457,30 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
         floors = reported = quota_floors(scores, cells, quota, floors, float(quota_min_score))
     results = map_frames(partial(run, tuple(float(f) for f in floors)), ids, workers=workers,
                          executor=executor, ray_address=ray_address, desc="pseudo-labels", progress=progress)
+    texts = {fid: text for fid, text, _, _ in results}
+    prior = None
+    if length_prior:
+        # one length for the split: the near boxes of every frame set it
+        kept = {fid: parse_label_lines(text.splitlines()) for fid, text in texts.items()}
+        length, n = length_prior_length(kept.values()), 0
+        if length is not None:
+            for fid, labels in kept.items():
+                labels, k = apply_length_prior(labels, length)
+                if k:
+                    texts[fid], n = "".join(line + "\n" for line in labels.to_lines()), n + k
+        prior = {"length": None if length is None else round(length, 6), "lengthened": n}
     totals = dict.fromkeys(STAT_KEYS, 0)
     without = []
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
-        for fid, text, stats, _ in results:
-            (tmp / f"{fid}.txt").write_text(text)
+        for fid, _, stats, _ in results:
+            (tmp / f"{fid}.txt").write_text(texts[fid])
             for k in totals:
                 totals[k] += stats[k]
             if use_pp and not stats["pp_filtered"] and stats["boxes"]:
                 without.append(fid)
     return {"out": out_dir, "frames": len(ids), "totals": totals, "without_pp": without,
-            "cell_floors": None if reported is None else [round(float(f), 6) for f in reported]}
+            "cell_floors": None if reported is None else [round(float(f), 6) for f in reported],
+            "length_prior": prior}
 
 
 def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: bool = True,
@@ -426,7 +488,8 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
                          min_score: float = 0.0, workers: int | None = None, executor: str = "local",
                          ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
                          progress: bool = True, fov: bool = True, min_score_small: float | None = None,
-                         quota=None, quota_min_score: float = 0.1, min_height_small: float | None = None) -> Path:
+                         quota=None, quota_min_score: float = 0.1, min_height_small: float | None = None,
+                         length_prior: bool = False) -> Path:
     """Turn a prediction folder into the next round's pseudo-labels.
 
     Parameters
@@ -468,6 +531,12 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
         clutter of the day (bins, cones, barriers, parked bicycles: gone on the next drive
         like a pedestrian), and small labels on it breed more of it each round; the mobile
         objects of that footprint stand taller.
+    length_prior : bool
+        After the filters, give the far car-wide boxes shorter than the near ones' median
+        length that length, their nearer end kept (:func:`apply_length_prior`): a prior the paper
+        does not use (it notes its boxes come out small). A far car shows the LiDAR its near
+        face, so its seed is fitted short, the detector learns short far boxes and hands them
+        on, and they miss IoU 0.5.
     Returns
     -------
     Path
@@ -484,4 +553,4 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
     return run_pseudo_label_filter(data, pred_dir, out_dir, split, use_pp, percentile, gamma, nms_iou,
                                    min_score, workers, executor, ray_address, overwrite, fast,
                                    progress, fov, min_score_small, quota, quota_min_score,
-                                   min_height_small)["out"]
+                                   min_height_small, length_prior)["out"]

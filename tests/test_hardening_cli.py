@@ -324,6 +324,7 @@ def test_selftrain_help_says_the_min_score_the_code_uses(capsys):
     assert f"bev {BEVDetector.pseudo_label_min_score_small}" in text, text
     assert f"pseudo_label_quota_round; bev {BEVDetector.pseudo_label_quota_round})" in text, text
     assert f"pseudo_label_min_height_small; bev {BEVDetector.pseudo_label_min_height_small};" in text, text
+    assert f"pseudo_label_length_prior; bev {'on' if BEVDetector.pseudo_label_length_prior else 'off'};" in text, text
 
 
 def test_selftrain_with_an_unknown_detector_creates_no_workspace(tiny_lyft_data, tmp_path, capsys):

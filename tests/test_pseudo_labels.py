@@ -534,3 +534,96 @@ def test_cli_pseudo_labels_quota_from_a_label_folder(world_pp, tmp_path, capsys)
     code, out, err = run_cli(common + ["--out", str(tmp_path / "plx"), "--quota-from", str(tmp_path / "nope")],
                              capsys)
     assert code == 2 and "--quota-from" in err and not (tmp_path / "plx").exists()
+
+
+# ----------------------------------------------------------------------------- length prior
+def _ends(labels):
+    """Both ends of each box's length axis in the camera's x-z plane, nearer end first."""
+    u = np.column_stack([np.cos(labels.ry), -np.sin(labels.ry)])
+    c = labels.loc[:, [0, 2]]
+    a, b = c + u * labels.dims[:, 2:3] / 2, c - u * labels.dims[:, 2:3] / 2
+    near_a = np.hypot(*a.T) <= np.hypot(*b.T)
+    return np.where(near_a[:, None], a, b), np.where(near_a[:, None], b, a)
+
+
+def test_length_prior_lengthens_far_car_wide_boxes_keeping_their_near_end():
+    from modest_bench.kitti import Labels
+    from modest_bench.reference.pseudo_labels import apply_length_prior, length_prior_length
+
+    # camera frame: z ahead, x right; dims h w l. A far car seen from behind (length along z),
+    # one seen from its side, one driving away to the left, a far pedestrian, a far long
+    # truck, a near short car
+    loc = [[2.0, 1.6, 40.0], [-6.0, 1.6, 55.0], [-20.0, 1.6, 45.0], [3.0, 1.6, 35.0], [1.0, 1.6, 60.0],
+           [2.0, 1.6, 12.0]]
+    dims = [[1.5, 1.8, 2.4], [1.5, 1.8, 3.0], [1.5, 1.9, 3.4], [1.7, 0.7, 0.6], [3.0, 2.4, 9.0], [1.5, 1.8, 2.8]]
+    ry = [math.pi / 2, 0.0, math.pi / 4, 0.0, math.pi / 2, math.pi / 2]
+    labels = Labels.from_boxes(loc, dims, ry)
+    before = (labels.loc.copy(), labels.dims.copy())
+    out, n = apply_length_prior(labels, 4.5)
+    assert n == 3
+    np.testing.assert_array_equal(labels.loc, before[0])  # the input is not modified
+    np.testing.assert_array_equal(labels.dims, before[1])
+    np.testing.assert_allclose(out.dims[:, 2], [4.5, 4.5, 4.5, 0.6, 9.0, 2.8])
+    np.testing.assert_array_equal(out.dims[:, :2], labels.dims[:, :2])
+    np.testing.assert_array_equal(out.ry, labels.ry)
+    near0, far0 = _ends(labels)
+    near1, far1 = _ends(out)
+    np.testing.assert_allclose(near1, near0, atol=1e-12)  # the face the LiDAR saw stays
+    # hand-worked: the car seen from behind grows 2.1 m away from the camera, its centre
+    # 1.05 m further along z; the side-on one grows along x, away from the camera (left)
+    np.testing.assert_allclose(out.loc[0], [2.0, 1.6, 41.05], atol=1e-12)
+    np.testing.assert_allclose(out.loc[1], [-6.75, 1.6, 55.0], atol=1e-12)
+    np.testing.assert_array_equal(out.loc[3:], labels.loc[3:])
+    assert apply_length_prior(labels, 2.0)[1] == 0
+    # the length: the median of the near car-wide boxes only (4.2, 4.4, 4.6, 5.0 -> 4.5)
+    near = Labels.from_boxes([[0, 1.6, z] for z in (5, 10, 20, 29.9, 29.0, 31.0)],
+                             [[1.5, 1.8, 4.2], [1.5, 1.6, 4.4], [1.5, 2.0, 4.6], [1.5, 1.9, 5.0], [1.7, 0.7, 0.7],
+                              [1.5, 1.8, 1.0]], [0.0] * 6)
+    assert length_prior_length([near, Labels.empty()]) == pytest.approx(4.5)
+    assert length_prior_length([labels.subset([3])]) is None
+
+
+def test_cli_pseudo_labels_length_prior(tmp_path, capsys):
+    """The scene's GT as predictions with the far cars cut short at their far end: the prior
+    gives them the near cars' median length (computed here from the predictions) and puts
+    their far end back beyond the returns."""
+    from modest_bench.kitti import Labels
+    from test_detector_scene import build_scene_data
+
+    root = build_scene_data(tmp_path / "d", n_train=6, n_test=1, seed=4)
+    ds, pred = Dataset(root), tmp_path / "pred"
+    cut = 0
+    for fid in ds.split("train"):
+        gt = ds.labels(fid)
+        gt = Labels.from_boxes(gt.loc, gt.dims, gt.ry, type="Car")
+        short = (gt.dims[:, 1] >= 1.5) & (gt.loc[:, 2] >= 30)
+        # cut 1.5 m off the far end: keep the near end (the prior's rule, run backwards)
+        loc, dims = gt.loc.copy(), gt.dims.copy()
+        u = np.column_stack([np.cos(gt.ry), -np.sin(gt.ry)])
+        away = np.where((u * loc[:, [0, 2]]).sum(1) >= 0, 1.0, -1.0)
+        loc[short, 0] -= away[short] * 0.75 * u[short, 0]
+        loc[short, 2] -= away[short] * 0.75 * u[short, 1]
+        dims[short, 2] -= 1.5
+        cut += int(short.sum())
+        write_labels(pred / f"{fid}.txt", Labels.from_boxes(loc, dims, gt.ry, type="Car", score=np.full(len(gt), 0.9)))
+    args = ["pseudo-labels", "--data", str(root), "--pred", str(pred), "--workers", "1", "--no-pp-filter"]
+    code, out, err = run_cli(args + ["--out", str(tmp_path / "plain")], capsys)
+    assert code == 0 and "length prior" not in out, err
+    # the length: the median over the labels the filters keep, near and car-wide
+    kept = [read_labels(tmp_path / "plain" / f"{fid}.txt") for fid in ds.split("train")]
+    near_lengths = np.concatenate([k.dims[(k.dims[:, 1] >= 1.5) & (k.loc[:, 2] < 30), 2] for k in kept if len(k)])
+    want = float(np.median(near_lengths))
+    assert cut >= 3 and len(near_lengths) >= 5
+    code, out, err = run_cli(args + ["--out", str(tmp_path / "prior"), "--length-prior"], capsys)
+    assert code == 0, err
+    grown = 0
+    for fid in ds.split("train"):
+        plain, prior = read_labels(tmp_path / "plain" / f"{fid}.txt"), read_labels(tmp_path / "prior" / f"{fid}.txt")
+        assert len(plain) == len(prior)
+        far = (plain.dims[:, 1] >= 1.5) & (plain.loc[:, 2] >= 30) & (plain.dims[:, 2] < want)
+        grown += int(far.sum())
+        np.testing.assert_allclose(prior.dims[far, 2], want, rtol=1e-9)
+        np.testing.assert_array_equal(prior.dims[~far], plain.dims[~far])
+        np.testing.assert_array_equal(prior.loc[~far], plain.loc[~far])
+        np.testing.assert_allclose(_ends(prior)[0][far], _ends(plain)[0][far], atol=1e-6)
+    assert grown >= 3 and f"length prior: {grown} far boxes lengthened to {want:.2f} m" in out

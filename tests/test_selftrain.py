@@ -315,6 +315,52 @@ def test_height_prior_drops_small_low_labels(plugin, scene, seeds, tmp_path):
     assert sorted(r1(tmp_path / "off")) == sorted(plain)
 
 
+def test_length_prior_lengthens_far_r1_labels(plugin, scene, seeds, tmp_path):
+    """--length-prior: R1's labels are the plain ones with the far car-wide boxes given the
+    near ones' median length (the reference's rule, applied here to the plain R1); off by
+    default, on from a detector's pseudo_label_length_prior, off again with the flag."""
+    from modest_bench.detectors.base import get_detector
+    from modest_bench.reference.pseudo_labels import apply_length_prior, length_prior_length
+    from modest_bench.rounds import PseudoLabels
+
+    def r1(work):
+        return {p.stem: read_labels(p) for p in sorted((work / "round_01" / "labels").glob("*.txt"))}
+
+    runner = CliRunner()
+    base = ["selftrain", "--data", str(scene), "--seeds", str(seeds), "--detector", "tiny", "--rounds", "1",
+            "--no-pp-filter", "--workers", "1", "--min-score", "0.5"]
+    assert runner.invoke(cli, base + ["--work", str(tmp_path / "plain")]).exit_code == 0
+    r = runner.invoke(cli, base + ["--work", str(tmp_path / "prior"), "--length-prior"])
+    assert r.exit_code == 0, r.output
+    plain, prior = r1(tmp_path / "plain"), r1(tmp_path / "prior")
+    length = length_prior_length(plain.values())
+    grown = 0
+    for fid, labels in plain.items():
+        want, n = apply_length_prior(labels, length)
+        grown += n
+        np.testing.assert_allclose(prior[fid].dims, want.dims, atol=1e-9)
+        np.testing.assert_allclose(prior[fid].loc, want.loc, atol=1e-9)
+    assert grown >= 2
+    assert json.loads((tmp_path / "prior" / "selftrain.json").read_text())["label_source"]["length_prior"] is True
+    assert "length_prior" not in PseudoLabels().config() and PseudoLabels(length_prior=True).config()["length_prior"]
+    with pytest.raises(ConfigError, match="length_prior must be True or False"):
+        PseudoLabels(length_prior=1)
+    det = get_detector("tiny", counter=str(tmp_path / "n"))
+    det.pseudo_label_length_prior = True
+    selftrain(scene, tmp_path / "attr", seeds=seeds, detector=det, rounds=1, pp_filter=False, workers=1,
+              progress=False, filter_options={"min_score": 0.5})
+    assert {f: l.dims.tolist() for f, l in r1(tmp_path / "attr").items()} == {f: l.dims.tolist()
+                                                                           for f, l in prior.items()}
+    selftrain(scene, tmp_path / "off", seeds=seeds, detector=det, rounds=1, pp_filter=False, workers=1,
+              progress=False, filter_options={"min_score": 0.5, "length_prior": False})
+    assert {f: l.dims.tolist() for f, l in r1(tmp_path / "off").items()} == {f: l.dims.tolist()
+                                                                          for f, l in plain.items()}
+    assert json.loads((tmp_path / "off" / "selftrain.json").read_text())["label_source"]["length_prior"] is False
+    r = runner.invoke(cli, base + ["--work", str(tmp_path / "flag"), "--no-length-prior"])
+    assert r.exit_code == 0 and json.loads((tmp_path / "flag" / "selftrain.json").read_text())[
+        "label_source"]["length_prior"] is False
+
+
 def test_quota_round_keeps_label_counts(plugin, scene, seeds, tmp_path):
     """The tiny oracle scores 0.9: a floor of 0.95 leaves no R1 label, unless R1 must keep
     the seeds' count in every depth band and footprint group (--quota-round 0), which brings

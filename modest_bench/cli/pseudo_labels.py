@@ -29,6 +29,10 @@ from .options import data_option, executor_options, split_option
 @click.option("--min-height-small", type=click.FloatRange(min=0), default=None,
               help="Drop boxes with a footprint under 1.5 m^2 lower than this (m): a height prior the "
                    "paper does not use, against the bins, cones and parked bicycles the PP score keeps.")
+@click.option("--length-prior", is_flag=True,
+              help="Give the far (>= 30 m) car-wide (>= 1.5 m) boxes shorter than the near ones' median "
+                   "length that length, their nearer end kept: a prior the paper does not use, against "
+                   "the short boxes of far cars, which show the LiDAR their near face only.")
 @click.option("--quota-from", "quota_from", type=click.Path(exists=True, file_okay=False), default=None,
               help="A label folder (e.g. the seeds): each camera-depth band (0-30, 30-50, 50-80, 80+ m) "
                    "and footprint group keeps at least as many boxes as it holds there, the score floor "
@@ -41,7 +45,7 @@ from .options import data_option, executor_options, split_option
 @executor_options
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
 def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_iou, min_score, min_score_small,
-                  min_height_small, quota_from, quota_min_score, no_fov, workers, executor, ray_address, overwrite):
+                  min_height_small, length_prior, quota_from, quota_min_score, no_fov, workers, executor, ray_address, overwrite):
     """Drop predicted boxes that hold no point or (MODEST) whose points are mostly
     persistent (PP percentile > gamma), then BEV NMS, then boxes outside the camera view; write Dynamic labels, one file a
     frame of SPLIT."""
@@ -53,7 +57,8 @@ def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_
                                   min_score=min_score, min_score_small=min_score_small, workers=workers,
                                   executor=executor,
                                   ray_address=ray_address, overwrite=overwrite, fov=not no_fov,
-                                  quota=quota, quota_min_score=quota_min_score, min_height_small=min_height_small)
+                                  quota=quota, quota_min_score=quota_min_score, min_height_small=min_height_small,
+                                  length_prior=length_prior)
     t = rep["totals"]
     pp_part = "empty" if no_pp else "empty or persistent"
     click.echo(f"pseudo-labels: {rep['frames']} frames, {t['boxes']} boxes -> {t['kept']} kept "
@@ -65,6 +70,10 @@ def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_
         click.echo("quota floors (large / small footprint): " + ", ".join(
             f"{band} m {rep['cell_floors'][2 * i]:.3f} / {rep['cell_floors'][2 * i + 1]:.3f}"
             for i, band in enumerate(quota_band_names())))
+    if rep["length_prior"] is not None:
+        lp = rep["length_prior"]
+        click.echo("length prior: " + (f"{lp['lengthened']} far boxes lengthened to {lp['length']:.2f} m"
+                                       if lp["length"] is not None else "no near car-wide box, nothing lengthened"))
     if rep["without_pp"]:
         click.echo(f"note: {len(rep['without_pp'])} frames had no PP score (no traversals); "
                    f"PP filter not applied there", err=True)

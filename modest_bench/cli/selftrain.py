@@ -34,6 +34,10 @@ from .train import detector_options
                    "height prior the paper does not use, against the bins, cones and parked bicycles "
                    "that the PP score keeps (default: the detector's pseudo_label_min_height_small; "
                    "bev 1.2; else none; 0 turns it off).")
+@click.option("--length-prior/--no-length-prior", default=None,
+              help="Far (>= 30 m) car-wide pseudo-labels shorter than the near ones' median length get "
+                   "it, their nearer end kept: a prior the paper does not use (default: the detector's "
+                   "pseudo_label_length_prior; bev on; else off).")
 @click.option("--quota-round", type=click.IntRange(min=0), default=None,
               help="From the round after it, each camera-depth band (0-30, 30-50, 50-80, 80+ m) and "
                    "footprint group keeps at least as many pseudo-labels as that round's labels had "
@@ -51,7 +55,7 @@ from .train import detector_options
 @seed_option
 @executor_options
 def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, warm_start, protocol, min_score,
-              min_score_small, min_height_small, quota_round, no_quota, quota_min_score, no_fov, train_scenes, seed, workers, executor,
+              min_score_small, min_height_small, length_prior, quota_round, no_quota, quota_min_score, no_fov, train_scenes, seed, workers, executor,
               ray_address):
     """Self-train a detector; prints the R0..RK table (also in WORK/summary.md)."""
     from ..selftrain import selftrain as run
@@ -69,6 +73,7 @@ def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, w
               filter_options={**({} if min_score is None else {"min_score": min_score}),
                               **({} if min_score_small is None else {"min_score_small": min_score_small}),
                               **({} if min_height_small is None else {"min_height_small": min_height_small}),
+                              **({} if length_prior is None else {"length_prior": length_prior}),
                               **({} if quota_round is None else {"quota_round": quota_round}),
                               **({"quota_round": None} if no_quota else {}),
                               **({} if quota_min_score is None else {"quota_min_score": quota_min_score}),
