@@ -208,7 +208,7 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
         ``pseudo_label_quota_round`` (bev: 1; None when absent), ``min_height_small`` (small
         footprints lower than it are dropped) to its ``pseudo_label_min_height_small`` (bev:
         1.2; None when absent: no height prior), ``length_prior`` (far car-wide labels get the
-        near ones' median length) to its ``pseudo_label_length_prior`` (bev: True; False when
+        near ones' median length) to its ``pseudo_label_length_prior`` (bev: False; False when
         absent), ``quota_min_score`` to 0.1.
     label_source : PseudoLabels, optional
         Where rounds >= 1 take their labels from, instead of ``pp_filter`` + ``filter_options``.

@@ -37,7 +37,7 @@ from .train import detector_options
 @click.option("--length-prior/--no-length-prior", default=None,
               help="Far (>= 30 m) car-wide pseudo-labels shorter than the near ones' median length get "
                    "it, their nearer end kept: a prior the paper does not use (default: the detector's "
-                   "pseudo_label_length_prior; bev on; else off).")
+                   "pseudo_label_length_prior; bev off; absent: off).")
 @click.option("--quota-round", type=click.IntRange(min=0), default=None,
               help="From the round after it, each camera-depth band (0-30, 30-50, 50-80, 80+ m) and "
                    "footprint group keeps at least as many pseudo-labels as that round's labels had "
