@@ -415,6 +415,7 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
     check_param("min_height_small", min_height_small,
                 min_height_small is None or (isinstance(min_height_small, num) and math.isfinite(min_height_small)
                                              and min_height_small >= 0), "None or a float >= 0", owner)
+    check_param("length_prior", length_prior, isinstance(length_prior, bool), "True or False", owner)
     ds = Dataset(data)
     pred_dir, out_dir = Path(pred_dir), Path(out_dir)
     if not pred_dir.is_dir():

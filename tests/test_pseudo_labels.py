@@ -176,6 +176,8 @@ def test_bad_inputs(world_pp, tmp_path):
         filter_pseudo_labels(world_pp, pred, tmp_path / "exists", progress=False)
     with pytest.raises(ConfigError, match="'percentile' parameter"):
         filter_pseudo_labels(world_pp, pred, tmp_path / "x", percentile=120, progress=False)
+    with pytest.raises(ConfigError, match="'length_prior' parameter"):  # "no" would read as on
+        filter_pseudo_labels(world_pp, pred, tmp_path / "x", length_prior="no", progress=False)
     (pred / "999999.txt").write_text("")
     with pytest.raises(ContractError, match="999999.txt: frame '999999' is not in split"):
         filter_pseudo_labels(world_pp, pred, tmp_path / "x", progress=False)
