@@ -50,7 +50,7 @@ from modest_bench.executors import map_frames
 from modest_bench.geometry import in_camera_fov, labels_to_lidar, points_in_boxes
 from modest_bench.io_utils import atomic_dir, check_replaceable
 from modest_bench.iou import nms_bev
-from modest_bench.kitti import DYNAMIC, Labels, parse_label_lines, read_labels
+from modest_bench.kitti import DYNAMIC, Labels, read_labels
 
 from .pp_score import load_pp_score, read_manifest
 
@@ -330,7 +330,7 @@ def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, ima
 
 def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percentile: float,
                 gamma: float, nms_iou: float, fast: bool, fov: bool, min_height_small, cell_floors: tuple, fid: str):
-    """Worker: (frame, label text, stats, (scores, quota cells) of the kept boxes or None)."""
+    """Worker: (frame, kept labels, stats, (scores, quota cells) of the kept boxes or None)."""
     data = Dataset(root)
     labels = read_labels(Path(pred_dir) / f"{fid}.txt")
     pts = data.points(fid)
@@ -346,7 +346,7 @@ def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percen
     stats["pp_filtered"] = pp is not None
     kept = _as_pseudo_labels(labels, idx)
     scored = None if labels.score is None else (labels.score[idx], quota_cells(labels.subset(idx)))
-    return fid, "".join(line + "\n" for line in kept.to_lines()), stats, scored
+    return fid, kept, stats, scored
 
 
 def label_quota(label_dir, frames=None, scale: float = 1.0) -> np.ndarray:
@@ -458,23 +458,21 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
         floors = reported = quota_floors(scores, cells, quota, floors, float(quota_min_score))
     results = map_frames(partial(run, tuple(float(f) for f in floors)), ids, workers=workers,
                          executor=executor, ray_address=ray_address, desc="pseudo-labels", progress=progress)
-    texts = {fid: text for fid, text, _, _ in results}
+    kept = {fid: labels for fid, labels, _, _ in results}
     prior = None
     if length_prior:
         # one length for the split: the near boxes of every frame set it
-        kept = {fid: parse_label_lines(text.splitlines()) for fid, text in texts.items()}
         length, n = length_prior_length(kept.values()), 0
         if length is not None:
             for fid, labels in kept.items():
-                labels, k = apply_length_prior(labels, length)
-                if k:
-                    texts[fid], n = "".join(line + "\n" for line in labels.to_lines()), n + k
+                kept[fid], k = apply_length_prior(labels, length)
+                n += k
         prior = {"length": None if length is None else round(length, 6), "lengthened": n}
     totals = dict.fromkeys(STAT_KEYS, 0)
     without = []
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         for fid, _, stats, _ in results:
-            (tmp / f"{fid}.txt").write_text(texts[fid])
+            (tmp / f"{fid}.txt").write_text("".join(line + "\n" for line in kept[fid].to_lines()))
             for k in totals:
                 totals[k] += stats[k]
             if use_pp and not stats["pp_filtered"] and stats["boxes"]:

@@ -208,9 +208,10 @@ class BEVDetector:
     #: a far car shows the LiDAR its near face, its seed is fitted short and this detector
     #: learns and hands on short far boxes, which miss IoU 0.5. Off: it gains up to R4 at IoU
     #: 0.25 and up to R9 at 0.5, and loses by R10. Demo world, from one R0 (AP_BEV / AP_3D
-    #: 0-80 m @ 0.25 and @ 0.5): R3 without it 45.4 / 41.8 and 21.1 / 16.9, with it 47.1 / 42.0 and 27.5 / 23.4; R10
-    #: without 49.1 / 45.7 and 20.7 / 16.6, with 44.2 / 40.7 and 21.1 / 16.3 (0-30 m @ 0.5
-    #: 52.1 at R2 -> 30.6: the near boxes' centres drift; cyclists' max recall 40.1).
+    #: 0-80 m @ 0.25 and @ 0.5): R3 without it 45.4 / 41.8 and 21.1 / 16.9, with it 47.1 /
+    #: 42.0 and 27.5 / 23.4; R10 without 49.1 / 45.7 and 20.7 / 16.6, with 44.2 / 40.7 and
+    #: 21.1 / 16.3 (0-30 m @ 0.5 52.1 at R2 -> 30.6: the near boxes' centres drift; cyclists'
+    #: max recall 40.1).
     pseudo_label_length_prior = False
 
     def __init__(self, epochs: int = 8, batch_size: int = 4, lr: float = 3e-3, weight_decay: float = 1e-4,
