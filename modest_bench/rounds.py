@@ -13,7 +13,8 @@ the round's resume hash and ``selftrain.json``) that writes a round's training l
   predictions filtered (PP filter on: MODEST; off: the ablation).
 
 A new strategy (reward-based, 2D-fused, ...) is a new class with the same three
-members (``kind``, ``config()``, ``make()``).
+members (``kind``, ``config()``, ``make()``), and optionally ``in_round(r)``: the source
+that round ``r`` uses (a schedule over rounds), whose ``config()`` is that round's.
 """
 
 from __future__ import annotations
@@ -114,11 +115,19 @@ class PseudoLabels:
     #: far car-wide labels shorter than the near ones' median length get it (False: as in
     #: the paper)
     length_prior: bool = False
+    #: with the length prior, the last round whose labels get it (None: every round); the
+    #: rounds after it make, and hash, their labels as without it
+    length_prior_rounds: int | None = None
     kind = "pseudo-labels"
 
     def __post_init__(self):
         if not isinstance(self.length_prior, bool):
             raise ConfigError(f"pseudo-label length_prior must be True or False. Got {self.length_prior!r} instead.")
+        k = self.length_prior_rounds
+        if k is not None and (isinstance(k, bool) or not isinstance(k, int) or k < 1):
+            raise ConfigError(f"pseudo-label length_prior_rounds must be None or an int >= 1. Got {k!r} instead.")
+        if k is not None and not self.length_prior:
+            raise ConfigError("pseudo-label length_prior_rounds needs length_prior=True")
         q = self.quota_round
         if q is not None and (isinstance(q, bool) or not isinstance(q, int) or q < 0):
             raise ConfigError(f"pseudo-label quota_round must be None or an int >= 0. Got {q!r} instead.")
@@ -136,8 +145,17 @@ class PseudoLabels:
                               f"known: {', '.join(sorted(names - {'pp_filter'}))}")
         return cls(pp_filter=bool(pp_filter), **options)
 
+    def in_round(self, r: int) -> "PseudoLabels":
+        """The source as round ``r`` applies it, ``length_prior_rounds`` resolved: a round
+        whose labels are made as without the prior is hashed as without it."""
+        if self.length_prior_rounds is None:
+            return self
+        return dataclasses.replace(self, length_prior=r <= self.length_prior_rounds, length_prior_rounds=None)
+
     def config(self, prev_pred_train_hash: str | None = None) -> dict:
         fields = dataclasses.asdict(self)
+        if fields["length_prior_rounds"] is None:
+            del fields["length_prior_rounds"]
         if fields["min_height_small"] is None:  # absent, so workspaces from before it stay valid
             del fields["min_height_small"]
         if not fields["length_prior"]:
@@ -148,6 +166,8 @@ class PseudoLabels:
         from .dataset import Dataset
         from .reference.pseudo_labels import filter_pseudo_labels, label_quota
 
+        if self.length_prior_rounds is not None:
+            return self.in_round(r).make(ctx, r, out, pred_dir)
         pred = pred_dir if pred_dir is not None else RoundDir(ctx.work, r - 1).pred_train
         quota = None
         if self.quota_round is not None and r > self.quota_round:

@@ -200,7 +200,8 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
         Evaluation protocol (default: ``modest-nuscenes`` for nuScenes data, else ``modest-lyft``).
     filter_options : dict, optional
         Fields of :class:`~modest_bench.rounds.PseudoLabels` (percentile, gamma, nms_iou,
-        min_score, min_score_small, min_height_small, length_prior, quota_round, quota_min_score, fov). ``min_score`` defaults to the detector's
+        min_score, min_score_small, min_height_small, length_prior, length_prior_rounds, quota_round,
+        quota_min_score, fov). ``min_score`` defaults to the detector's
         ``pseudo_label_min_score`` attribute (bev: 0.4; 0 when absent), ``min_score_small``
         (footprints under 1.5 m^2) to its ``pseudo_label_min_score_small`` (bev: 0.3; None
         when absent: the same floor), ``quota_round`` (after that round, each depth band and
@@ -209,7 +210,8 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
         footprints lower than it are dropped) to its ``pseudo_label_min_height_small`` (bev:
         1.2; None when absent: no height prior), ``length_prior`` (far car-wide labels get the
         near ones' median length) to its ``pseudo_label_length_prior`` (bev: False; False when
-        absent), ``quota_min_score`` to 0.1.
+        absent), ``length_prior_rounds`` (with the length prior: rounds 1 to this one get it,
+        the later ones not) to None (every round), ``quota_min_score`` to 0.1.
     label_source : PseudoLabels, optional
         Where rounds >= 1 take their labels from, instead of ``pp_filter`` + ``filter_options``.
     train_scenes : float in (0, 1], optional
@@ -291,8 +293,8 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
     bar = tqdm(range(rounds + 1), desc="selftrain", unit="round", disable=not progress, leave=False)
     for r in bar:
         rd = RoundDir(work, r)
-        source = r0_source if r == 0 else label_source
-        inputs = {"source": r0_config if r == 0 else label_source.config(prev["outputs"]["pred_train"]),
+        source = r0_source if r == 0 else _in_round(label_source, r)
+        inputs = {"source": r0_config if r == 0 else source.config(prev["outputs"]["pred_train"]),
                   "frames": _hash_json([r0_frames, train_frames]), "data": data_hash, "detector": det_hash,
                   "seed": int(seed), "warm_start": bool(warm_start) and r > 0,
                   "init": prev["outputs"]["model"] if warm_start and r > 0 else None,
@@ -359,6 +361,11 @@ def _eval_step(ctx: _Context, rd: RoundDir) -> dict:
     return result
 
 
+def _in_round(label_source, r: int):
+    """The label source round ``r`` uses (a source may schedule itself over rounds)."""
+    return label_source.in_round(r) if hasattr(label_source, "in_round") else label_source
+
+
 def handed_on_labels(work, r: int, out) -> Path:
     """The labels round ``r``'s train predictions hand on: ``round_{r+1}/labels`` when that
     round has run, else the same label source (``selftrain.json``) applied into ``out``."""
@@ -367,7 +374,7 @@ def handed_on_labels(work, r: int, out) -> Path:
     if nxt.done.is_file() and nxt.labels.is_dir():
         return nxt.labels
     cfg = json.loads((work / "selftrain.json").read_text())
-    source = label_source_from_config(cfg["label_source"])
+    source = _in_round(label_source_from_config(cfg["label_source"]), r + 1)
     ctx = _Context(work, work / "data", work / "data", [], [], [], None, None, None, "local", None, False)
     source.make(ctx, r + 1, Path(out), pred_dir=RoundDir(work, r).pred_train)
     return Path(out)

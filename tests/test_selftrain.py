@@ -361,6 +361,54 @@ def test_length_prior_lengthens_far_r1_labels(plugin, scene, seeds, tmp_path):
         "label_source"]["length_prior"] is False
 
 
+def test_length_prior_rounds_stops_the_prior_after_its_round(plugin, scene, seeds, tmp_path):
+    """--length-prior-rounds 1: R1's labels and hash are --length-prior's, R2's are its own
+    R1 predictions filtered as without the prior (the prior would have grown some), hashed
+    as without it; the option needs the prior and is validated."""
+    from modest_bench.reference.pseudo_labels import (apply_length_prior, filter_pseudo_labels,
+                                                      length_prior_length)
+    from modest_bench.rounds import PseudoLabels
+
+    def labels(work, r):
+        return {p.stem: read_labels(p) for p in sorted((work / f"round_{r:02d}" / "labels").glob("*.txt"))}
+
+    def done(work, r):
+        return json.loads((work / f"round_{r:02d}" / "DONE").read_text())["inputs"]["source"]
+
+    runner = CliRunner()
+    base = ["selftrain", "--data", str(scene), "--seeds", str(seeds), "--detector", "tiny", "--rounds", "2",
+            "--no-pp-filter", "--workers", "1", "--min-score", "0.5"]
+    for name, extra in (("prior", ["--length-prior"]), ("first", ["--length-prior-rounds", "1"])):
+        r = runner.invoke(cli, base + ["--work", str(tmp_path / name), *extra])
+        assert r.exit_code == 0, r.output
+    prior, first = tmp_path / "prior", tmp_path / "first"
+    assert {f: l.dims.tolist() for f, l in labels(first, 1).items()} == {f: l.dims.tolist()
+                                                                      for f, l in labels(prior, 1).items()}
+    assert done(first, 1) == done(prior, 1) and done(first, 1)["length_prior"] is True
+    assert "length_prior" not in done(first, 2) and done(prior, 2)["length_prior"] is True
+    want = tmp_path / "want"
+    filter_pseudo_labels(first / "data", first / "round_01" / "pred_train", want, split="train", use_pp=False,
+                         min_score=0.5, workers=1, progress=False)
+    want = {p.stem: read_labels(p) for p in sorted(want.glob("*.txt"))}
+    got = labels(first, 2)
+    assert sorted(got) == sorted(want)
+    for fid in want:
+        np.testing.assert_allclose(got[fid].dims, want[fid].dims, atol=1e-9)
+        np.testing.assert_allclose(got[fid].loc, want[fid].loc, atol=1e-9)
+    length = length_prior_length(want.values())
+    assert sum(apply_length_prior(ls, length)[1] for ls in want.values()) >= 1  # the prior would act here
+    ls = json.loads((first / "selftrain.json").read_text())["label_source"]
+    assert ls["length_prior"] is True and ls["length_prior_rounds"] == 1
+    for bad in (0, True, 1.5):
+        with pytest.raises(ConfigError, match="length_prior_rounds must be None or an int >= 1"):
+            PseudoLabels(length_prior=True, length_prior_rounds=bad)
+    with pytest.raises(ConfigError, match="length_prior_rounds needs length_prior=True"):
+        PseudoLabels(length_prior_rounds=2)
+    r = runner.invoke(cli, base + ["--work", str(tmp_path / "both"), "--length-prior-rounds", "1",
+                                   "--no-length-prior"])
+    assert r.exit_code == 2 and "not both" in r.output and not (tmp_path / "both").exists()
+
+
 def test_quota_round_keeps_label_counts(plugin, scene, seeds, tmp_path):
     """The tiny oracle scores 0.9: a floor of 0.95 leaves no R1 label, unless R1 must keep
     the seeds' count in every depth band and footprint group (--quota-round 0), which brings

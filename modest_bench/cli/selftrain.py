@@ -38,6 +38,9 @@ from .train import detector_options
               help="Far (>= 30 m) car-wide pseudo-labels shorter than the near ones' median length get "
                    "it, their nearer end kept: a prior the paper does not use (default: the detector's "
                    "pseudo_label_length_prior; bev off; absent: off).")
+@click.option("--length-prior-rounds", type=click.IntRange(min=1), default=None,
+              help="The length prior for rounds 1 to this one only, the later rounds' labels as "
+                   "without it (implies --length-prior; default: every round).")
 @click.option("--quota-round", type=click.IntRange(min=0), default=None,
               help="From the round after it, each camera-depth band (0-30, 30-50, 50-80, 80+ m) and "
                    "footprint group keeps at least as many pseudo-labels as that round's labels had "
@@ -55,8 +58,8 @@ from .train import detector_options
 @seed_option
 @executor_options
 def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, warm_start, protocol, min_score,
-              min_score_small, min_height_small, length_prior, quota_round, no_quota, quota_min_score, no_fov, train_scenes, seed, workers, executor,
-              ray_address):
+              min_score_small, min_height_small, length_prior, length_prior_rounds, quota_round, no_quota,
+              quota_min_score, no_fov, train_scenes, seed, workers, executor, ray_address):
     """Self-train a detector; prints the R0..RK table (also in WORK/summary.md)."""
     from ..selftrain import selftrain as run
 
@@ -66,6 +69,10 @@ def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, w
         raise click.UsageError("--seeds is required (or --supervised to train on ground truth)")
     if no_quota and quota_round is not None:
         raise click.UsageError("give either --quota-round or --no-quota, not both")
+    if length_prior_rounds is not None:
+        if length_prior is False:
+            raise click.UsageError("give either --length-prior-rounds or --no-length-prior, not both")
+        length_prior = True
     res = run(data, work, seeds=seeds, detector=detector, rounds=rounds, supervised=supervised,
               pp_filter=not no_pp, warm_start=warm_start, seed=seed,
               detector_options=options, workers=workers, executor=executor,
@@ -74,6 +81,7 @@ def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, w
                               **({} if min_score_small is None else {"min_score_small": min_score_small}),
                               **({} if min_height_small is None else {"min_height_small": min_height_small}),
                               **({} if length_prior is None else {"length_prior": length_prior}),
+                              **({} if length_prior_rounds is None else {"length_prior_rounds": length_prior_rounds}),
                               **({} if quota_round is None else {"quota_round": quota_round}),
                               **({"quota_round": None} if no_quota else {}),
                               **({} if quota_min_score is None else {"quota_min_score": quota_min_score}),
