@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from modest_bench.dataset import Dataset
 from modest_bench.detectors import bev_refine
 from modest_bench.detectors.base import get_detector
 from modest_bench.detectors.bev_data import Grid, augment, bev_features, decode, make_targets
 from modest_bench.errors import ConfigError, ContractError
-from modest_bench.geometry import points_in_boxes
+from modest_bench.geometry import labels_to_lidar, points_in_boxes
 from modest_bench.kitti import read_labels
 
 from test_detector_scene import build_scene_data
@@ -363,6 +364,46 @@ def test_second_stage_refits_extents(scene, trained, tmp_path):
     off = np.concatenate([read_labels(tmp_path / "nofloor" / f"{f}.txt").dims for f in frames])
     assert on.shape == off.shape and np.all(on[:, 0] == off[:, 0]) and np.all(on[:, 1:] >= off[:, 1:] - 1e-6)
     assert np.any(on[:, 1:] > off[:, 1:] + 1e-3)
+
+
+def test_second_stage_moves_boxes_to_hold_their_returns(scene, trained, tmp_path):
+    """contain=True: the same boxes as the default (off) on the same checkpoint but for their
+    BEV centres, each moved only where that box left some of its inner returns out, and then
+    holding all of them (brute force with points_in_boxes)."""
+    _, ckpt, off_dir = trained
+    pred = tmp_path / "on"
+    get_detector("bev", contain=True, **FAST).predict(scene, "test", ckpt, pred)
+    ds = Dataset(scene)
+    moved = 0
+    for f in ds.split("test"):
+        on, off = read_labels(pred / f"{f}.txt"), read_labels(off_dir / f"{f}.txt")
+        assert len(on) == len(off)
+        if not len(on):
+            continue
+        np.testing.assert_array_equal(on.dims, off.dims)
+        np.testing.assert_array_equal(on.score, off.score)
+        np.testing.assert_array_equal(on.ry, off.ry)
+        calib = ds.calib(f)
+        b_on, b_off = labels_to_lidar(on, calib), labels_to_lidar(off, calib)
+        pf = bev_refine.PointFrame(ds.points(f)[:, :3])
+        for a, b in zip(b_on, b_off):
+            g = pf.ground(b)
+            u, v, _ = pf.inner(b, g)
+            c, s = math.cos(b[6]), math.sin(b[6])
+            held = np.column_stack([b[0] + u * c - v * s, b[1] + u * s + v * c, np.full(len(u), a[2])])
+            if np.abs(a[:2] - b[:2]).max() > 0.011:  # KITTI files keep centimetres
+                moved += 1
+                assert not points_in_boxes(held, b[None])[:, 0].all()  # it had left some out
+                # along each axis the returns' spread fits, the moved box holds them all
+                # (within the files' rounding)
+                d = held[:, :2] - a[:2]
+                for axis, size in (((c, s), a[3]), ((-s, c), a[4])):
+                    w = d @ np.asarray(axis)
+                    if np.ptp(w) <= size - 0.03:
+                        assert np.abs(w).max() <= size / 2 + 0.015
+    assert moved > 0
+    # off (the default) hashes as the checkpoints and workspaces from before the option
+    assert "contain" not in get_detector("bev").config() and get_detector("bev", contain=True).config()["contain"]
 
 
 def test_predictions_follow_the_contract(scene, trained):

@@ -211,3 +211,43 @@ def test_match_is_nearest_first_one_to_one():
     # brute force: 0.3->0.25 is the nearest pair; 0.0 then takes 0.9 (0.9 m); 5.0 is too far
     assert m.tolist() == [1, 0, -1]
     assert br.match(p, q[:0]).tolist() == [-1, -1, -1]
+
+
+def test_contain_moves_a_drifted_box_back_over_its_returns():
+    # a car seen from its side: returns on its near side face and its roof only, as a LiDAR
+    # sees it; the box keeps its size and heading but sits 0.12 m too far across its width
+    rng = np.random.default_rng(7)
+    pts, car = _scene(rng, box=(8.0, 6.0, -0.95, 4.0, 1.8, 1.5, 0.05))
+    pts = pts[pts[:, 2] < -1.6]  # the ground only
+    c, s = math.cos(car[6]), math.sin(car[6])
+    u = rng.uniform(-2.0, 2.0, 400)
+    side = np.column_stack([u, np.full(400, -0.9), rng.uniform(-1.6, -0.3, 400)])  # the face towards y < 6
+    roof = np.column_stack([rng.uniform(-1.0, 1.0, 200), rng.uniform(-0.9, 0.9, 200), np.full(200, -0.25)])
+    local = np.vstack([side, roof])
+    xy = car[:2] + np.column_stack([local[:, 0] * c - local[:, 1] * s, local[:, 0] * s + local[:, 1] * c])
+    pts = np.vstack([pts, np.column_stack([xy, local[:, 2]])])
+    pf = br.PointFrame(pts)
+    away = np.array([-s, c])  # the box's width axis, pointing away from the sensor at y = 0
+    drifted = car.copy()
+    drifted[:2] += 0.12 * away
+    g = np.array([pf.ground(drifted)])
+    out = br.contain(pf, drifted[None], g)[0]
+    # the least move that holds the returns: the near face back at the side's returns (the
+    # roof's ends lie inside the box either way, so the length axis does not move)
+    np.testing.assert_array_equal(out[2:], drifted[2:])
+    lu, lv, _ = pf.inner(drifted, g[0])
+    expect = drifted[:2] + (lv.min() + drifted[4] / 2) * away
+    np.testing.assert_allclose(out[:2], expect, atol=1e-9)
+    assert abs(np.dot(out[:2] - car[:2], away)) < 0.01
+    # brute force: every inner return of the drifted box lies inside the moved one
+    world = drifted[:2] + np.column_stack([lu * c - lv * s, lu * s + lv * c])
+    inside = points_in_boxes(np.column_stack([world, np.full(len(world), out[2])]), out[None])[:, 0]
+    assert inside.all()
+    # a box that holds its returns already, and one the returns spread wider than (no floor),
+    # are not moved; nor is a box without ground
+    np.testing.assert_allclose(br.contain(pf, car[None], g)[0], car, atol=1e-12)  # its side face lies on it
+    narrow = drifted.copy()
+    narrow[4] = 1.0
+    moved = br.contain(pf, narrow[None], g)[0]
+    np.testing.assert_allclose(np.dot(moved[:2] - narrow[:2], away), 0.0, atol=1e-12)
+    np.testing.assert_array_equal(br.contain(pf, drifted[None], np.array([np.nan]))[0], drifted)

@@ -170,6 +170,14 @@ class BEVDetector:
         With ``refine_extents``: no box ends shorter or narrower than its inner returns'
         extent along that axis (:func:`~.bev_refine.refine_extents`). The fit hands its
         labels' shortness on, so without the floor the boxes shorten round after round.
+    contain : bool
+        The second stage moves each box, by the least distance along its axes, to hold its
+        inner returns (:func:`~.bev_refine.contain`). Without it the near boxes' centres
+        drift away from the sensor round after round (bench preset, 0-30 m, across the
+        width: -0.01 m at R0, +0.20 m at R10), the side they show outside them. Off by
+        default: it lifts every single model (supervised, bench preset, AP_BEV @ 0.25 75.6
+        -> 76.5), but over the demo world's ten rounds its IoU 0.5 falls below R0 (R10 19.1
+        / 14.5 against R0 21.0 / 17.2; off: 20.7 / 16.6 against 19.9 / 16.7).
     device : str
         ``auto`` (CUDA when torch sees one, else CPU), ``cpu`` or ``cuda``. CPU runs are
         bit-reproducible; CUDA runs are seeded but may differ in the last bits.
@@ -222,7 +230,7 @@ class BEVDetector:
                  fov_filter: bool = True, fov_rule: str = "label_2", gt_sampling: int = 0, min_radius: int = 1, reg_radius: int = 1, small_area: float = 1.5,
                  heading: str = "axis",
                  refine: bool = True, refine_frames: int = 120, refine_on_ground: bool = True,
-                 refine_extents: bool = True, extent_floor: bool = True,
+                 refine_extents: bool = True, extent_floor: bool = True, contain: bool = False,
                  device: str = "auto", progress: bool = True):
         check_param("epochs", epochs, isinstance(epochs, int) and epochs >= 1, "an int >= 1", OWNER)
         check_param("batch_size", batch_size, isinstance(batch_size, int) and batch_size >= 1, "an int >= 1", OWNER)
@@ -270,7 +278,7 @@ class BEVDetector:
                     "an int >= 1", OWNER)
         self.refine, self.refine_frames = bool(refine), refine_frames
         self.refine_on_ground, self.refine_extents = bool(refine_on_ground), bool(refine_extents)
-        self.extent_floor = bool(extent_floor)
+        self.extent_floor, self.contain = bool(extent_floor), bool(contain)
 
     @property
     def heads(self) -> int:
@@ -291,7 +299,9 @@ class BEVDetector:
                 "refine": self.refine, "refine_frames": self.refine_frames,
                 "refine_on_ground": self.refine_on_ground, "refine_extents": self.refine_extents,
                 "extent_floor": self.extent_floor,
-                # only when on, so the checkpoints and workspaces from before it stay valid
+                # only when on, so the checkpoints and workspaces from before them (made
+                # without them) stay valid
+                **({"contain": True} if self.refine and self.contain else {}),
                 **({"gt_sampling": self.gt_sampling} if self.gt_sampling else {})}
 
     # ------------------------------------------------------------------ data
@@ -524,6 +534,8 @@ class BEVDetector:
                             boxes = bev_refine.refine_extents(boxes, ground, ext, coef_bev,
                                                               size_group(boxes, self.small_area),
                                                               self.extent_floor)
+                        if self.contain:
+                            boxes = bev_refine.contain(pf, boxes, ground)
                     preds[fr["id"]] = self._frame_labels(fr, boxes, scores)
                 bar.update(len(batch))
             bar.close()

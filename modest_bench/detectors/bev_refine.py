@@ -217,6 +217,37 @@ def refine_extents(boxes: np.ndarray, ground: np.ndarray, extents: np.ndarray, c
     return out
 
 
+def contain(frame: PointFrame, boxes: np.ndarray, ground: np.ndarray) -> np.ndarray:
+    """Boxes moved along their own axes, by the least distance, so that each holds its inner
+    returns (:meth:`PointFrame.inner`: the footprint plus :data:`INNER_MARGIN`); sizes,
+    heights and headings kept. An axis along which the returns spread wider than the box
+    (no extent floor) is left alone, as is a box with fewer than two returns or no ground.
+
+    Why: the network learns from its labels where a box's centre lies behind the faces it
+    sees, and each round it put the centre a few centimetres further from the sensor than
+    its labels did (bench preset, cars at 0-30 m, across their width: +0.02-0.04 m a round
+    on its own training frames), so by R10 the near boxes sat 0.2 m too far, the side they
+    show outside them. Whatever the labels say, a box that leaves its own returns out is
+    wrong; moving it back costs its size nothing and stops that compounding.
+    """
+    out = np.array(boxes, np.float64).reshape(-1, 7)
+    for k, b in enumerate(out):
+        if not math.isfinite(ground[k]):
+            continue
+        u, v, _ = frame.inner(b, ground[k])
+        if len(u) < 2:
+            continue
+        shift = []
+        for d, size in ((u, b[3]), (v, b[4])):
+            lo, hi = d.max() - size / 2, d.min() + size / 2
+            # the least move that puts [min, max] inside [-size/2, size/2]: 0 when it is
+            shift.append(min(max(0.0, lo), hi) if lo <= hi else 0.0)
+        c, s = math.cos(b[6]), math.sin(b[6])
+        out[k, 0] += shift[0] * c - shift[1] * s
+        out[k, 1] += shift[0] * s + shift[1] * c
+    return out
+
+
 def fit(features: np.ndarray, targets: np.ndarray) -> list | None:
     """Ridge fits of each target column (e.g. bottom and top above the ground); ``None``
     when too few samples.
