@@ -24,6 +24,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from .converters.fov import RULES as FOV_RULES
 from .errors import ConfigError, ContractError
 from .io_utils import atomic_dir
 
@@ -103,6 +104,8 @@ class PseudoLabels:
     nms_iou: float = 0.1
     min_score: float = 0.0
     fov: bool = True
+    #: which boxes the FOV filter keeps (:func:`~modest_bench.reference.pseudo_labels.filter_pseudo_labels`)
+    fov_rule: str = "centre"
     min_score_small: float | None = None
     #: from the round after it, every quota cell (depth band x footprint group) keeps at
     #: least as many labels as this round's labels had there, per frame (0: the seeds);
@@ -128,6 +131,9 @@ class PseudoLabels:
             raise ConfigError(f"pseudo-label length_prior_rounds must be None or an int >= 1. Got {k!r} instead.")
         if k is not None and not self.length_prior:
             raise ConfigError("pseudo-label length_prior_rounds needs length_prior=True")
+        if self.fov_rule not in ("label_2", *FOV_RULES):
+            raise ConfigError(f"pseudo-label fov_rule must be one of {', '.join(('label_2', *FOV_RULES))}. "
+                              f"Got {self.fov_rule!r} instead.")
         q = self.quota_round
         if q is not None and (isinstance(q, bool) or not isinstance(q, int) or q < 0):
             raise ConfigError(f"pseudo-label quota_round must be None or an int >= 0. Got {q!r} instead.")
@@ -160,6 +166,8 @@ class PseudoLabels:
             del fields["min_height_small"]
         if not fields["length_prior"]:
             del fields["length_prior"]
+        if fields["fov_rule"] == "centre":
+            del fields["fov_rule"]
         return {"kind": self.kind, **fields, "pred_train": prev_pred_train_hash}
 
     def make(self, ctx, r: int, out: Path, pred_dir: Path | None = None) -> None:
@@ -183,7 +191,7 @@ class PseudoLabels:
                              ray_address=ctx.ray_address, overwrite=True, progress=ctx.progress,
                              min_score_small=self.min_score_small, quota=quota,
                              quota_min_score=self.quota_min_score, min_height_small=self.min_height_small,
-                             length_prior=self.length_prior)
+                             length_prior=self.length_prior, fov_rule=self.fov_rule)
 
 
 def label_source_from_config(cfg: dict):

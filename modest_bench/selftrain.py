@@ -201,7 +201,7 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
     filter_options : dict, optional
         Fields of :class:`~modest_bench.rounds.PseudoLabels` (percentile, gamma, nms_iou,
         min_score, min_score_small, min_height_small, length_prior, length_prior_rounds, quota_round,
-        quota_min_score, fov). ``min_score`` defaults to the detector's
+        quota_min_score, fov, fov_rule). ``min_score`` defaults to the detector's
         ``pseudo_label_min_score`` attribute (bev: 0.4; 0 when absent), ``min_score_small``
         (footprints under 1.5 m^2) to its ``pseudo_label_min_score_small`` (bev: 0.3; None
         when absent: the same floor), ``quota_round`` (after that round, each depth band and
@@ -211,7 +211,9 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
         1.2; None when absent: no height prior), ``length_prior`` (far car-wide labels get the
         near ones' median length) to its ``pseudo_label_length_prior`` (bev: False; False when
         absent), ``length_prior_rounds`` (with the length prior: rounds 1 to this one get it,
-        the later ones not) to None (every round), ``quota_min_score`` to 0.1.
+        the later ones not) to None (every round), ``fov_rule`` (which boxes are in the camera
+        view) to its ``pseudo_label_fov_rule`` (bev: ``centre``; ``centre`` when absent),
+        ``quota_min_score`` to 0.1.
     label_source : PseudoLabels, optional
         Where rounds >= 1 take their labels from, instead of ``pp_filter`` + ``filter_options``.
     train_scenes : float in (0, 1], optional
@@ -273,7 +275,8 @@ def selftrain(data, work, *, seeds=None, detector="bev", rounds: int = 10, super
                    "min_score_small": getattr(det, "pseudo_label_min_score_small", None),
                    "quota_round": getattr(det, "pseudo_label_quota_round", None),
                    "min_height_small": getattr(det, "pseudo_label_min_height_small", None),
-                   "length_prior": bool(getattr(det, "pseudo_label_length_prior", False)), **(filter_options or {})}
+                   "length_prior": bool(getattr(det, "pseudo_label_length_prior", False)),
+                   "fov_rule": getattr(det, "pseudo_label_fov_rule", "centre"), **(filter_options or {})}
         label_source = PseudoLabels.from_options(pp_filter, **options)
     ctx = _Context(work, view, r0_view, train_frames, r0_frames, test_frames, det,
                    protocol or _default_protocol(source_ds), workers, executor, ray_address, progress)

@@ -11,10 +11,12 @@ after these filters, per frame:
    (alpha = 20) of the PP scores of its points exceeds ``gamma`` (0.7): most of it is
    persistent background, not a mobile object;
 3. greedy BEV NMS at IoU ``nms_iou`` (0.1), highest score first;
-4. (``fov``, default) a box whose centre does not project into the frame's camera
-   image, in front of the camera, is dropped -- after NMS, as the authors'
-   ``combine_labels.py`` does with ``fov_only=True``, so that a detector trained on the
-   whole scan hands on the same camera-view labels the seeds are.
+4. (``fov``, default) a box out of the frame's camera view is dropped -- after NMS, as
+   the authors' ``combine_labels.py`` does with ``fov_only=True``, so that a detector
+   trained on the whole scan hands on camera-view labels as the seeds are. Out of view is,
+   by ``fov_rule``, the authors' test (``centre``: the box centre does not project into
+   the image, in front of the camera) or the one the data's ``label_2`` was kept by
+   (``label_2``), which also keeps the objects at the image's edge that the test set holds.
 5. (``length_prior``, off by default; over the whole split) a car-wide box
    (:data:`LENGTH_PRIOR_MIN_WIDTH`) at camera depth :data:`LENGTH_PRIOR_FROM` or more that
    is shorter than the median length of the car-wide boxes nearer than that is given that
@@ -47,7 +49,9 @@ from numba import njit
 from modest_bench.dataset import Dataset
 from modest_bench.errors import ConfigError, ContractError, DataError, check_param
 from modest_bench.executors import map_frames
-from modest_bench.geometry import in_camera_fov, labels_to_lidar, points_in_boxes
+from modest_bench.converters.fov import RULES as FOV_RULES
+from modest_bench.converters.fov import label_2_mask
+from modest_bench.geometry import labels_to_lidar, points_in_boxes
 from modest_bench.io_utils import atomic_dir, check_replaceable
 from modest_bench.iou import nms_bev
 from modest_bench.kitti import DYNAMIC, Labels, read_labels
@@ -248,7 +252,8 @@ def pseudo_label_keep(points, boxes, pp=None, percentile: float = 20.0, gamma: f
 # ----------------------------------------------------------------------------- per frame
 def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.0, gamma: float = 0.7,
                  nms_iou: float = 0.1, min_score: float = 0.0, fast: bool = True, image_size=None,
-                 min_score_small: float | None = None, cell_floors=None, min_height_small: float | None = None):
+                 min_score_small: float | None = None, cell_floors=None, min_height_small: float | None = None,
+                 fov_rule: str = "centre"):
     """Filter one frame's predictions.
 
     Parameters
@@ -259,8 +264,8 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
     calib : Calib
     pp : ndarray of shape (M,) or None (no PP filter)
     image_size : (width, height) or None
-        The frame's image: boxes whose centre projects outside it are dropped after NMS
-        (None: no FOV filter).
+        The frame's image: boxes out of its view (``fov_rule``) are dropped after NMS (None:
+        no FOV filter).
     min_score_small : float or None
         The score floor of boxes with a footprint under :data:`SMALL_AREA` (people,
         bicycles) instead of ``min_score`` (None: the same floor).
@@ -270,6 +275,10 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
     min_height_small : float or None
         Drop boxes with a footprint under :data:`SMALL_AREA` lower than this (m), before
         NMS (None: no height prior).
+    fov_rule : str
+        Which boxes are in view, one of :data:`~modest_bench.converters.fov.RULES`:
+        ``centre`` (the authors' ``is_within_fov``), or the rule a ``label_2`` was written
+        by (``corners-all``, ``corners-front``).
 
     Returns
     -------
@@ -282,7 +291,7 @@ def filter_frame(labels: Labels, points, calib, pp=None, percentile: float = 20.
     if cell_floors is None:
         cell_floors = cell_floors_of(min_score, min_score_small)
     idx, stats = _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, image_size, cell_floors,
-                             min_height_small)
+                             min_height_small, fov_rule)
     return _as_pseudo_labels(labels, idx), stats
 
 
@@ -294,7 +303,7 @@ def _as_pseudo_labels(labels: Labels, idx) -> Labels:
 
 
 def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, image_size, cell_floors,
-                min_height_small=None):
+                min_height_small=None, fov_rule="centre"):
     """:func:`filter_frame`'s decision, ``cell_floors`` a floor per quota cell: (sorted
     indices of the kept boxes, stats)."""
     n = len(labels)
@@ -321,7 +330,7 @@ def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, ima
     stats["nms"] = len(idx) - len(kept)
     idx = np.sort(idx[kept])
     if image_size is not None and len(idx):
-        inside = in_camera_fov(boxes[idx], calib, image_size)
+        inside = label_2_mask(boxes[idx], calib, image_size, fov_rule)
         stats["fov"] = int((~inside).sum())
         idx = idx[inside]
     stats["kept"] = len(idx)
@@ -329,7 +338,8 @@ def _kept_index(labels, points, calib, pp, percentile, gamma, nms_iou, fast, ima
 
 
 def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percentile: float,
-                gamma: float, nms_iou: float, fast: bool, fov: bool, min_height_small, cell_floors: tuple, fid: str):
+                gamma: float, nms_iou: float, fast: bool, fov: bool, fov_rule: str, min_height_small,
+                cell_floors: tuple, fid: str):
     """Worker: (frame, kept labels, stats, (scores, quota cells) of the kept boxes or None)."""
     data = Dataset(root)
     labels = read_labels(Path(pred_dir) / f"{fid}.txt")
@@ -342,7 +352,7 @@ def _filter_one(root: str, pred_dir: str, use_pp: bool, no_pp: frozenset, percen
         pp = load_pp_score(root, fid)
     image_size = data.image_size(fid) if fov else None
     idx, stats = _kept_index(labels, pts, data.calib(fid), pp, percentile, gamma, nms_iou, fast, image_size,
-                             cell_floors, min_height_small)
+                             cell_floors, min_height_small, fov_rule)
     stats["pp_filtered"] = pp is not None
     kept = _as_pseudo_labels(labels, idx)
     scored = None if labels.score is None else (labels.score[idx], quota_cells(labels.subset(idx)))
@@ -389,8 +399,8 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                             min_score: float = 0.0, workers: int | None = None, executor: str = "local",
                             ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
                             progress: bool = True, fov: bool = True, min_score_small: float | None = None,
-                            quota=None, quota_min_score: float = 0.1, min_height_small: float | None = None,
-                            length_prior: bool = False) -> dict:
+                                        quota=None, quota_min_score: float = 0.1, min_height_small: float | None = None,
+                            length_prior: bool = False, fov_rule: str = "centre") -> dict:
     """:func:`filter_pseudo_labels`, returning ``{"out": Path, "frames": n, "totals": {...},
     "without_pp": [frames that had no PP score], "cell_floors": [...] or None,
     "length_prior": {"length": m or None, "lengthened": n} or None}`` for reports."""
@@ -416,7 +426,13 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                 min_height_small is None or (isinstance(min_height_small, num) and math.isfinite(min_height_small)
                                              and min_height_small >= 0), "None or a float >= 0", owner)
     check_param("length_prior", length_prior, isinstance(length_prior, bool), "True or False", owner)
+    check_param("fov_rule", fov_rule, fov_rule in ("label_2", *FOV_RULES), " or ".join(("label_2", *FOV_RULES)),
+                owner)
     ds = Dataset(data)
+    if fov_rule == "label_2":
+        fov_rule = ds.meta.get("label_2_rule", "centre")
+        if fov_rule not in FOV_RULES:
+            raise DataError(f"{ds.root / 'meta.json'}: unknown label_2_rule {fov_rule!r}; one of {', '.join(FOV_RULES)}")
     pred_dir, out_dir = Path(pred_dir), Path(out_dir)
     if not pred_dir.is_dir():
         raise ContractError("prediction folder is missing", pred_dir)
@@ -441,7 +457,7 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                             f"--data {ds.root}, or disable the PP filter)")
         no_pp = frozenset(manifest.get("skipped", {}))
     run = partial(_filter_one, str(ds.root), str(pred_dir), bool(use_pp), no_pp, float(percentile),
-                  float(gamma), float(nms_iou), bool(fast), bool(fov),
+                  float(gamma), float(nms_iou), bool(fast), bool(fov), fov_rule,
                   None if min_height_small is None else float(min_height_small))
     floors = cell_floors_of(min_score, min_score_small)
     reported = None
@@ -488,7 +504,7 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
                          ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
                          progress: bool = True, fov: bool = True, min_score_small: float | None = None,
                          quota=None, quota_min_score: float = 0.1, min_height_small: float | None = None,
-                         length_prior: bool = False) -> Path:
+                         length_prior: bool = False, fov_rule: str = "centre") -> Path:
     """Turn a prediction folder into the next round's pseudo-labels.
 
     Parameters
@@ -511,6 +527,13 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
     fov : bool
         Keep only boxes whose centre projects into the frame's own camera image (the
         authors' ``fov_only=True``; they used one fixed image size per dataset).
+    fov_rule : str
+        Which boxes are in view: ``centre`` (default, the authors' ``is_within_fov``: the
+        box centre projects into the image), ``label_2`` (the rule the data's ``label_2``
+        kept its boxes by, ``label_2_rule`` in ``meta.json``: the benchmark's objects), or
+        one of :data:`~modest_bench.converters.fov.RULES`. With ``centre`` the objects at
+        the image's edge whose centre lies outside it are never labelled, so the next
+        detector learns them as background although the test set holds them.
     min_score_small : float or None
         The floor for footprints under :data:`SMALL_AREA` m^2 instead of ``min_score``: a
         detector whose small objects peak on their own heatmap (``bev``) scores them on
@@ -552,4 +575,4 @@ def filter_pseudo_labels(data, pred_dir, out_dir, split: str = "train", use_pp: 
     return run_pseudo_label_filter(data, pred_dir, out_dir, split, use_pp, percentile, gamma, nms_iou,
                                    min_score, workers, executor, ray_address, overwrite, fast,
                                    progress, fov, min_score_small, quota, quota_min_score,
-                                   min_height_small, length_prior)["out"]
+                                   min_height_small, length_prior, fov_rule)["out"]

@@ -3,6 +3,7 @@ and the whole filter (library and CLI) on the hand-built world of test_pp_score.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -13,7 +14,7 @@ from shapely.geometry import Point, Polygon
 from modest_bench.cli import main
 from modest_bench.dataset import Dataset
 from modest_bench.errors import ConfigError, ContractError, DataError
-from modest_bench.geometry import corners_lidar, labels_to_lidar, lidar_to_labels
+from modest_bench.geometry import corners_lidar, labels_to_lidar, lidar_to_labels, points_in_boxes
 from modest_bench.kitti import read_labels, write_labels
 from modest_bench.reference.pp_score import compute_pp_scores
 from modest_bench.reference.pseudo_labels import (filter_frame, filter_pseudo_labels, pseudo_label_keep,
@@ -401,6 +402,47 @@ def test_fov_filter_runs_after_nms():
     everything, stats = filter_frame(labels, pts, calib)
     np.testing.assert_array_equal(everything.loc, labels.loc[[0, 2, 3]])
     assert stats["fov"] == 0
+    # the label_2 rule of Lyft keeps the first box: its centre is 12.7 px left of the image,
+    # its corner (x 12, y 9.7) projects to u = 960 - 9700 / 13 = 213.8; the box behind stays out
+    edge, stats = filter_frame(labels, pts, calib, image_size=(1920, 1080), fov_rule="corners-all")
+    np.testing.assert_array_equal(edge.loc, labels.loc[[0, 2]])
+    assert stats["fov"] == 1 and stats["nms"] == 1
+
+
+def test_cli_fov_rule_label_2_keeps_what_the_data_label_2_holds(tiny_lyft_pp, tmp_path, capsys):
+    """Predictions that are every object of the scan (label_full): with ``--fov-rule
+    label_2`` the kept ones are the objects the converter wrote to label_2 (by meta.json's
+    ``label_2_rule``, corners-all on Lyft), with the authors' centre test fewer."""
+    ds = Dataset(tiny_lyft_pp)
+    assert ds.meta["label_2_rule"] == "corners-all"
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    frames = ds.split("train")
+    for fid in frames:
+        full = ds.labels(fid, "label_full")
+        write_labels(pred / f"{fid}.txt", dataclasses.replace(full, score=np.linspace(0.9, 0.5, len(full))))
+    args = ["pseudo-labels", "--data", str(tiny_lyft_pp), "--pred", str(pred), "--workers", "1", "--no-pp-filter",
+            "--nms-iou", "1"]
+    code, out, err = run_cli(args + ["--out", str(tmp_path / "l2"), "--fov-rule", "label_2"], capsys)
+    assert code == 0, err
+    code, out, err = run_cli(args + ["--out", str(tmp_path / "centre")], capsys)
+    assert code == 0, err
+    n_edge = 0
+    for fid in frames:
+        want = ds.labels(fid, "label_2")
+        want = want.subset(want.type != "DontCare")
+        got, centre = read_labels(tmp_path / "l2" / f"{fid}.txt"), read_labels(tmp_path / "centre" / f"{fid}.txt")
+        key = lambda loc: tuple(np.round(loc, 2))  # noqa: E731
+        got_keys, centre_keys = {key(v) for v in got.loc}, {key(v) for v in centre.loc}
+        want_keys = [key(v) for v in want.loc]
+        assert got_keys <= set(want_keys) and centre_keys <= got_keys, fid
+        n_edge += len(got_keys - centre_keys)
+        # a label_2 object left out holds no return (an empty box is no label, whatever the rule)
+        held = points_in_boxes(ds.points(fid)[:, :3], labels_to_lidar(want, ds.calib(fid))).any(0)
+        assert all((k in got_keys) == bool(h) for k, h in zip(want_keys, held)), fid
+    assert n_edge > 0  # the fixture has objects at the image's edge
+    code, out, err = run_cli(args + ["--out", str(tmp_path / "bad"), "--fov-rule", "middle"], capsys)
+    assert code == 2 and "--fov-rule" in err and not (tmp_path / "bad").exists()
 
 
 # ----------------------------------------------------------------------------- label quota

@@ -503,3 +503,38 @@ def test_handed_on_labels_are_the_label_source_applied(plugin, scene, seeds, tmp
     want = filter_pseudo_labels(work / "data", work / "round_01" / "pred_train", tmp_path / "want", use_pp=False,
                                 nms_iou=0.3, workers=1, progress=False)
     assert {p.name: p.read_bytes() for p in got.iterdir()} == {p.name: p.read_bytes() for p in want.iterdir()}
+
+
+def test_fov_rule_reaches_the_pseudo_labels_and_their_hash(plugin, scene, seeds, tmp_path):
+    """--fov-rule label_2: R1's labels are R0's train predictions filtered with that rule,
+    the round's hash records it, the default (the authors' centre test) hashes as before;
+    a detector may name its own rule (pseudo_label_fov_rule); a bad rule is refused."""
+    from modest_bench.detectors.base import get_detector
+    from modest_bench.reference.pseudo_labels import filter_pseudo_labels
+    from modest_bench.rounds import PseudoLabels
+
+    def done(work):
+        return json.loads((work / "round_01" / "DONE").read_text())["inputs"]["source"]
+
+    runner = CliRunner()
+    base = ["selftrain", "--data", str(scene), "--seeds", str(seeds), "--detector", "tiny", "--rounds", "1",
+            "--no-pp-filter", "--workers", "1", "--min-score", "0.5"]
+    r = runner.invoke(cli, base + ["--work", str(tmp_path / "l2"), "--fov-rule", "label_2"])
+    assert r.exit_code == 0, r.output
+    work = tmp_path / "l2"
+    want = tmp_path / "want"
+    filter_pseudo_labels(work / "data", work / "round_00" / "pred_train", want, split="train", use_pp=False,
+                         min_score=0.5, workers=1, progress=False, fov_rule="label_2")
+    got = {p.stem: read_labels(p).loc.tolist() for p in sorted((work / "round_01" / "labels").glob("*.txt"))}
+    assert got == {p.stem: read_labels(p).loc.tolist() for p in sorted(want.glob("*.txt"))}
+    assert done(work)["fov_rule"] == "label_2"
+    assert "fov_rule" not in PseudoLabels().config() and PseudoLabels(fov_rule="label_2").config()["fov_rule"]
+    det = get_detector("tiny", counter=str(tmp_path / "n"))
+    det.pseudo_label_fov_rule = "label_2"
+    selftrain(scene, tmp_path / "attr", seeds=seeds, detector=det, rounds=1, pp_filter=False, workers=1,
+              progress=False, filter_options={"min_score": 0.5})
+    assert done(tmp_path / "attr")["fov_rule"] == "label_2"
+    with pytest.raises(ConfigError, match="fov_rule must be one of"):
+        PseudoLabels(fov_rule="middle")
+    r = runner.invoke(cli, base + ["--work", str(tmp_path / "bad"), "--fov-rule", "middle"])
+    assert r.exit_code == 2 and "--fov-rule" in r.output and not (tmp_path / "bad").exists()

@@ -42,10 +42,15 @@ from .options import data_option, executor_options, split_option
 @click.option("--no-fov-filter", "no_fov", is_flag=True,
               help="Keep boxes outside the camera view too (the authors keep only those whose "
                    "centre projects into the image).")
+@click.option("--fov-rule", type=click.Choice(["centre", "label_2", "corners-all", "corners-front"]),
+              default="centre", show_default=True,
+              help="Which boxes are in the camera view: the box centre projects into the image (the "
+                   "authors'), or the rule the data's label_2 kept its objects by (label_2, from "
+                   "meta.json), which keeps the objects at the image's edge the test set holds.")
 @executor_options
 @click.option("--overwrite", is_flag=True, help="Replace OUT if it exists.")
 def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_iou, min_score, min_score_small,
-                  min_height_small, length_prior, quota_from, quota_min_score, no_fov, workers, executor, ray_address, overwrite):
+                  min_height_small, length_prior, quota_from, quota_min_score, no_fov, fov_rule, workers, executor, ray_address, overwrite):
     """Drop predicted boxes that hold no point or (MODEST) whose points are mostly
     persistent (PP percentile > gamma), then BEV NMS, then boxes outside the camera view; write Dynamic labels, one file a
     frame of SPLIT."""
@@ -58,7 +63,7 @@ def pseudo_labels(data, pred_dir, out_dir, split, no_pp, percentile, gamma, nms_
                                   executor=executor,
                                   ray_address=ray_address, overwrite=overwrite, fov=not no_fov,
                                   quota=quota, quota_min_score=quota_min_score, min_height_small=min_height_small,
-                                  length_prior=length_prior)
+                                  length_prior=length_prior, fov_rule=fov_rule)
     t = rep["totals"]
     pp_part = "empty" if no_pp else "empty or persistent"
     click.echo(f"pseudo-labels: {rep['frames']} frames, {t['boxes']} boxes -> {t['kept']} kept "

@@ -52,6 +52,11 @@ from .train import detector_options
 @click.option("--no-fov-filter", "no_fov", is_flag=True,
               help="Pseudo-labels keep boxes outside the camera view too (the authors keep only those "
                    "whose centre projects into the image).")
+@click.option("--fov-rule", type=click.Choice(["centre", "label_2", "corners-all", "corners-front"]), default=None,
+              help="Which boxes the pseudo-labels' camera-view filter keeps: the box centre projects "
+                   "into the image (centre, the authors'), or the rule the data's label_2 kept its "
+                   "objects by (label_2), which keeps the objects at the image's edge the test set "
+                   "holds (default: the detector's pseudo_label_fov_rule; bev centre).")
 @click.option("--train-scenes", type=click.FloatRange(0, 1, min_open=True), default=None,
               help="Self-train over this fraction of DATA's train scenes (every frame of them; 1 = all), "
                    "whatever frames the seeds cover (paper Table 8). Default: the seeded frames.")
@@ -59,7 +64,7 @@ from .train import detector_options
 @executor_options
 def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, warm_start, protocol, min_score,
               min_score_small, min_height_small, length_prior, length_prior_rounds, quota_round, no_quota,
-              quota_min_score, no_fov, train_scenes, seed, workers, executor, ray_address):
+              quota_min_score, no_fov, fov_rule, train_scenes, seed, workers, executor, ray_address):
     """Self-train a detector; prints the R0..RK table (also in WORK/summary.md)."""
     from ..selftrain import selftrain as run
 
@@ -85,7 +90,8 @@ def selftrain(data, seeds, detector, options, rounds, work, supervised, no_pp, w
                               **({} if quota_round is None else {"quota_round": quota_round}),
                               **({"quota_round": None} if no_quota else {}),
                               **({} if quota_min_score is None else {"quota_min_score": quota_min_score}),
-                              **({"fov": False} if no_fov else {})} or None,
+                              **({"fov": False} if no_fov else {}),
+                              **({} if fov_rule is None else {"fov_rule": fov_rule})} or None,
               train_scenes=train_scenes)
     done = [r["round"] for r in res["rounds"] if r["skipped"]]
     if done:
