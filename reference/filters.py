@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from modest_bench.errors import check_param
-from modest_bench.geometry import in_camera_fov
+from modest_bench.converters.fov import label_2_mask
 from modest_bench.iou import nms_bev
 
 MIN_POINTS = 10
@@ -96,6 +96,7 @@ def seed_nms(boxes, n_points, threshold: float = NMS_IOU) -> np.ndarray:
     return np.sort(keep)
 
 
-def fov_mask(boxes, calib, image_size) -> np.ndarray:
-    """(C,) bool: the box centre projects into the front camera image (w, h)."""
-    return in_camera_fov(boxes, calib, image_size)
+def fov_mask(boxes, calib, image_size, rule: str = "centre") -> np.ndarray:
+    """(C,) bool: the box is in the front camera image (w, h): its centre projects into it
+    (``centre``, the authors'), or a ``label_2`` rule of :mod:`~modest_bench.converters.fov`."""
+    return label_2_mask(boxes, calib, image_size, rule)

@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from modest_bench.converters.fov import RULES as FOV_RULES
 from modest_bench.dataset import Dataset
 from modest_bench.errors import ConfigError, ContractError, DataError, check_param
 from modest_bench.executors import map_frames
@@ -111,6 +112,9 @@ class SeedParams:
     box_bottom: str = "scan"  # "scan": lowest scan point in the footprint (authors); "plane"
     nms_iou: float = filters.NMS_IOU
     fov: bool = True
+    #: which boxes are in the camera view: the authors' ``centre`` test, ``label_2`` (the
+    #: data's ``label_2_rule``) or one of :data:`~modest_bench.converters.fov.RULES`
+    fov_rule: str = "centre"
     # randomness (RANSAC)
     seed: int = 0
 
@@ -120,6 +124,8 @@ class SeedParams:
         check_param("edge_choice", self.edge_choice, self.edge_choice in box_fit.EDGE_CHOICES,
                     f"one of {box_fit.EDGE_CHOICES}", owner)
         check_param("box_bottom", self.box_bottom, self.box_bottom in BOX_BOTTOMS, f"one of {BOX_BOTTOMS}", owner)
+        rules = ("label_2", *FOV_RULES)
+        check_param("fov_rule", self.fov_rule, self.fov_rule in rules, f"one of {rules}", owner)
         for name in ("ground_threshold", "graph_radius", "eps", "d0", "angle_step_deg"):
             v = getattr(self, name)
             check_param(name, v, isinstance(v, (int, float)) and v > 0, "a float in (0, inf)", owner)
@@ -151,7 +157,10 @@ class SeedParams:
         return replace(base, **_checked(overrides))
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if d["fov_rule"] == "centre":  # absent, so seeds from before it stay valid
+            del d["fov_rule"]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "SeedParams":
@@ -289,7 +298,7 @@ def seeds_for_frame(points, tau, calib, image_size, params: SeedParams | dict | 
     labels = cluster.dbscan_graph(g, eps=p.eps, min_samples=p.min_samples, fast=fast)
     boxes, n_pts = boxes_from_clusters(obj, obj_h, obj_tau, labels, plane, p, fast, info, scan=pts)
     if p.fov and len(boxes):
-        inside = filters.fov_mask(boxes, calib, image_size)
+        inside = filters.fov_mask(boxes, calib, image_size, p.fov_rule)
         boxes, n_pts = boxes[inside], n_pts[inside]
     info["after_fov"] = len(boxes)
     info["n_points_per_seed"] = n_pts.tolist()
@@ -425,6 +434,8 @@ def generate_seeds(data, out, variant: str = "modest", split: str = "train", wor
     if "ground_z_max" not in params:
         params["ground_z_max"] = ground.Z_MAX_NUSCENES if ds.dataset == "nuscenes" else ground.Z_MAX_LYFT
     p = SeedParams.for_variant(variant, seed=seed, **params)
+    if p.fov_rule == "label_2":
+        p = replace(p, fov_rule=ds.meta.get("label_2_rule", "centre"))
     split_ids = ds.split(split)
     if frames is None:
         frames = split_ids

@@ -348,3 +348,34 @@ def test_ray_executor_matches_local(handmade, tmp_path):
     a = generate_seeds(handmade, tmp_path / "local", workers=1, progress=False)
     b = generate_seeds(handmade, tmp_path / "ray", workers=2, executor="ray", progress=False)
     assert snapshot(a) == snapshot(b)
+
+
+def test_cli_fov_rule_label_2_keeps_the_seeds_label_2_would_hold(tiny_lyft_pp, tiny_lyft_seeds, tmp_path, capsys):
+    """``--fov-rule label_2`` on Lyft data: the seeds are the view-free seeds the corners
+    rule keeps (the authors' centre rule's seeds among them, and some at the image's edge
+    besides); the default's manifest names no rule, so seeds from before it stay valid."""
+    from modest_bench.converters.fov import label_2_mask
+    from modest_bench.dataset import Dataset
+
+    ds = Dataset(tiny_lyft_pp)
+    args = ["seeds", "--data", str(tiny_lyft_pp), "--workers", "1"]
+    code, _, err = run_cli(args + ["--out", str(tmp_path / "l2"), "--fov-rule", "label_2"], capsys)
+    assert code == 0, err
+    generate_seeds(tiny_lyft_pp, tmp_path / "all", workers=1, progress=False, fov=False)
+    assert read_seeds_manifest(tmp_path / "l2")["params"]["fov_rule"] == "corners-all"
+    assert "fov_rule" not in read_seeds_manifest(tiny_lyft_seeds)["params"]
+    extra = 0
+    for f in sorted((tmp_path / "all").glob("*.txt")):
+        every, calib = read_labels(f), ds.calib(f.stem)
+        if not len(every):
+            continue
+        keep = label_2_mask(labels_to_lidar(every, calib), calib, ds.image_size(f.stem), "corners-all")
+        got, centre = read_labels(tmp_path / "l2" / f.name), read_labels(tiny_lyft_seeds / f.name)
+        np.testing.assert_allclose(got.loc, every.loc[keep], atol=1e-9, err_msg=f.stem)
+        assert {tuple(v) for v in centre.loc.round(4)} <= {tuple(v) for v in got.loc.round(4)}, f.stem
+        extra += len(got) - len(centre)
+    assert extra > 0
+    code, _, err = run_cli(args + ["--out", str(tmp_path / "bad"), "--fov-rule", "middle"], capsys)
+    assert code == 2 and "--fov-rule" in err and not (tmp_path / "bad").exists()
+    with pytest.raises(ConfigError, match="fov_rule"):
+        SeedParams(fov_rule="middle")

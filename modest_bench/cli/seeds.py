@@ -26,7 +26,13 @@ from .options import data_option, executor_options, seed_option, split_option
 @click.option("--legacy", is_flag=True,
               help="modest-bench's rules before the authors' code became the reference: 30 m ground disc, "
                    "ground removed everywhere, no cluster range, bottoms at min(plane, lowest point).")
-def seeds(data, out, variant, split, workers, executor, ray_address, seed, overwrite, frames_of, scenes, legacy):
+@click.option("--fov-rule", type=click.Choice(["centre", "label_2", "corners-all", "corners-front"]),
+              default="centre", show_default=True,
+              help="Which seeds are in the camera view: the box centre projects into the image (the "
+                   "authors'), or the rule the data's label_2 kept its objects by (label_2, from "
+                   "meta.json), which keeps the objects at the image's edge the test set holds.")
+def seeds(data, out, variant, split, workers, executor, ray_address, seed, overwrite, frames_of, scenes, legacy,
+          fov_rule):
     """Seed boxes for every frame of a split of DATA (resumable: a rerun with the same
     parameters skips finished frames)."""
     from ..reference.seeds import LEGACY, generate_seeds, read_seeds_manifest
@@ -45,6 +51,8 @@ def seeds(data, out, variant, split, workers, executor, ray_address, seed, overw
         ds = Dataset(data)
         frames = scene_subset(ds, ds.split(split) if frames is None else frames, scenes)
     params = dict(LEGACY) if legacy else {}
+    if fov_rule != "centre":
+        params["fov_rule"] = fov_rule
     path = generate_seeds(data, out, variant=variant, split=split, workers=workers, executor=executor,
                           ray_address=ray_address, overwrite=overwrite, seed=seed, frames=frames, **params)
     manifest = read_seeds_manifest(path)
