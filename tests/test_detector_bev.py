@@ -406,6 +406,38 @@ def test_second_stage_moves_boxes_to_hold_their_returns(scene, trained, tmp_path
     assert "contain" not in get_detector("bev").config() and get_detector("bev", contain=True).config()["contain"]
 
 
+
+def test_second_stage_recentres_small_boxes_on_their_returns(scene, trained, tmp_path):
+    """recentre=True: on the same checkpoint, the vehicles are the default's (off), and each
+    small box is the default's moved as bev_refine.recentre moves it (within the files'
+    centimetres), NMS dropping any that then overlap a better one."""
+    _, ckpt, off_dir = trained
+    pred = tmp_path / "on"
+    get_detector("bev", recentre=True, **FAST).predict(scene, "test", ckpt, pred)
+    ds = Dataset(scene)
+    moved = 0
+    for f in ds.split("test"):
+        on, off = read_labels(pred / f"{f}.txt"), read_labels(off_dir / f"{f}.txt")
+        if not len(off):
+            assert not len(on)
+            continue
+        calib = ds.calib(f)
+        b_on, b_off = labels_to_lidar(on, calib), labels_to_lidar(off, calib)
+        small_off = b_off[:, 3] * b_off[:, 4] < 1.5
+        big_on = b_on[:, 3] * b_on[:, 4] >= 1.5
+        np.testing.assert_allclose(b_on[big_on], b_off[~small_off], atol=1e-9)
+        pf = bev_refine.PointFrame(ds.points(f)[:, :3])
+        ground = np.array([pf.ground(b) for b in b_off])
+        want = bev_refine.recentre(pf, b_off, ground, small_off)[small_off]
+        for a in b_on[~big_on]:
+            d = np.abs(want[:, :2] - a[:2]).max(1)
+            assert d.min() < 0.02, f
+            moved += int(np.abs(b_off[small_off][d.argmin(), :2] - a[:2]).max() > 0.011)
+        assert len(b_on[~big_on]) <= small_off.sum()
+    assert moved > 0
+    assert "recentre" not in get_detector("bev").config() and get_detector("bev", recentre=True).config()["recentre"]
+
+
 def test_predictions_follow_the_contract(scene, trained):
     _, _, pred = trained
     frames = (scene / "ImageSets" / "test.txt").read_text().split()

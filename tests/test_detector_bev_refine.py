@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from modest_bench.detectors import bev_refine as br
 from modest_bench.detectors.bev_data import size_group
@@ -251,3 +252,33 @@ def test_contain_moves_a_drifted_box_back_over_its_returns():
     moved = br.contain(pf, narrow[None], g)[0]
     np.testing.assert_allclose(np.dot(moved[:2] - narrow[:2], away), 0.0, atol=1e-12)
     np.testing.assert_array_equal(br.contain(pf, drifted[None], np.array([np.nan]))[0], drifted)
+
+
+def test_recentre_moves_a_small_box_onto_the_person_it_sees():
+    # a person 10 m ahead and 2 m left, seen from the sensor: returns on the near half of a
+    # 0.3 m cylinder from the knees up; the proposal sits 0.3 m off, beside them
+    rng = np.random.default_rng(3)
+    pts, _ = _scene(rng)
+    pts = pts[pts[:, 2] < -1.6]  # the ground only
+    axis = np.array([10.0, 2.0])
+    ray = axis / np.hypot(*axis)
+    facing = math.atan2(-ray[1], -ray[0])
+    ang = facing + rng.uniform(-np.pi / 2, np.pi / 2, 300)
+    body = np.column_stack([axis[0] + 0.3 * np.cos(ang), axis[1] + 0.3 * np.sin(ang), rng.uniform(-1.3, 0.0, 300)])
+    pf = br.PointFrame(np.vstack([pts, body]))
+    prop = np.array([10.25, 2.2, -0.85, 0.6, 0.6, 1.7, 0.3])
+    car = np.array([20.0, -3.0, -0.95, 4.0, 1.8, 1.5, 0.0])
+    boxes = np.array([prop, car, [30.0, 8.0, -0.85, 0.6, 0.6, 1.7, 0.0]])  # the last: nothing there
+    g = np.array([pf.ground(b) for b in boxes])
+    out = br.recentre(pf, boxes, g, small=np.array([True, False, True]))
+    # hand-worked: the centroid of the body's returns (every one within reach after the first
+    # step; the ground's lie under the band), then RECENTRE_BACK along the ray
+    centroid = body[:, :2].mean(0)
+    expect = centroid + br.RECENTRE_BACK * centroid / np.hypot(*centroid)
+    np.testing.assert_allclose(out[0, :2], expect, atol=1e-9)
+    np.testing.assert_array_equal(out[0, 2:], prop[2:])
+    assert np.hypot(*(out[0, :2] - axis)) < 0.12 < np.hypot(*(prop[:2] - axis))
+    # the centroid of a half ring of radius r lies 2 r / pi in front of its axis
+    assert np.dot(axis - centroid, ray) == pytest.approx(2 * 0.3 / np.pi, abs=0.02)
+    np.testing.assert_array_equal(out[1:], boxes[1:])  # not small; no returns within reach
+    np.testing.assert_array_equal(br.recentre(pf, boxes, np.full(3, np.nan), np.ones(3, bool)), boxes)

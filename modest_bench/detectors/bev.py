@@ -178,6 +178,11 @@ class BEVDetector:
         default: it lifts every single model (supervised, bench preset, AP_BEV @ 0.25 75.6
         -> 76.5), but over the demo world's ten rounds its IoU 0.5 falls below R0 (R10 19.1
         / 14.5 against R0 21.0 / 17.2; off: 20.7 / 16.6 against 19.9 / 16.7).
+    recentre : bool
+        The second stage moves each small box (footprint under ``small_area``) onto its
+        returns (:func:`~.bev_refine.recentre`), then NMS among them again: a 1 m head cell places a
+        0.6 m pedestrian's centre too coarsely for IoU 0.25. Off by default (see the README
+        for what it measured).
     device : str
         ``auto`` (CUDA when torch sees one, else CPU), ``cpu`` or ``cuda``. CPU runs are
         bit-reproducible; CUDA runs are seeded but may differ in the last bits.
@@ -231,6 +236,7 @@ class BEVDetector:
                  heading: str = "axis",
                  refine: bool = True, refine_frames: int = 120, refine_on_ground: bool = True,
                  refine_extents: bool = True, extent_floor: bool = True, contain: bool = False,
+                 recentre: bool = False,
                  device: str = "auto", progress: bool = True):
         check_param("epochs", epochs, isinstance(epochs, int) and epochs >= 1, "an int >= 1", OWNER)
         check_param("batch_size", batch_size, isinstance(batch_size, int) and batch_size >= 1, "an int >= 1", OWNER)
@@ -279,6 +285,7 @@ class BEVDetector:
         self.refine, self.refine_frames = bool(refine), refine_frames
         self.refine_on_ground, self.refine_extents = bool(refine_on_ground), bool(refine_extents)
         self.extent_floor, self.contain = bool(extent_floor), bool(contain)
+        self.recentre = bool(recentre)
 
     @property
     def heads(self) -> int:
@@ -302,6 +309,7 @@ class BEVDetector:
                 # only when on, so the checkpoints and workspaces from before them (made
                 # without them) stay valid
                 **({"contain": True} if self.refine and self.contain else {}),
+                **({"recentre": True} if self.refine and self.recentre else {}),
                 **({"gt_sampling": self.gt_sampling} if self.gt_sampling else {})}
 
     # ------------------------------------------------------------------ data
@@ -536,6 +544,16 @@ class BEVDetector:
                                                               self.extent_floor)
                         if self.contain:
                             boxes = bev_refine.contain(pf, boxes, ground)
+                        if self.recentre:
+                            small = size_group(boxes, self.small_area) == 1
+                            boxes = bev_refine.recentre(pf, boxes, ground, small)
+                            # two proposals may have found the same person (a vehicle is not
+                            # theirs to suppress)
+                            idx = np.flatnonzero(small)
+                            drop = np.setdiff1d(idx, idx[rotated_nms(boxes[idx][:, [0, 1, 3, 4, 6]], scores[idx],
+                                                                     self.nms_iou)])
+                            keep = np.setdiff1d(np.arange(len(boxes)), drop)
+                            boxes, scores = boxes[keep], scores[keep]
                     preds[fr["id"]] = self._frame_labels(fr, boxes, scores)
                 bar.update(len(batch))
             bar.close()

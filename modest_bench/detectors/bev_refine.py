@@ -248,6 +248,48 @@ def contain(frame: PointFrame, boxes: np.ndarray, ground: np.ndarray) -> np.ndar
     return out
 
 
+#: :func:`recentre`: the reach of a small box's returns around its centre (m), the band of
+#: them above the ground (m), the mean-shift steps, the least returns a step needs, and how
+#: far behind their centroid, away from the sensor, the centre is put (m): a LiDAR sees
+#: the near half of a person, whose returns' centroid lies in front of the body's axis
+RECENTRE_RADIUS = 0.6
+RECENTRE_BAND = (0.2, 2.2)
+RECENTRE_STEPS = 3
+RECENTRE_MIN_POINTS = 3
+RECENTRE_BACK = 0.1
+
+
+def recentre(frame: PointFrame, boxes: np.ndarray, ground: np.ndarray, small: np.ndarray) -> np.ndarray:
+    """The ``small`` boxes moved onto their returns: from the box's centre,
+    :data:`RECENTRE_STEPS` mean-shift steps over the returns within :data:`RECENTRE_RADIUS`
+    (BEV) in :data:`RECENTRE_BAND` above the ground, then :data:`RECENTRE_BACK` further along
+    the ray from the sensor. A box whose step finds fewer than :data:`RECENTRE_MIN_POINTS`
+    returns, or that has no ground, stays; sizes, heights and headings are kept.
+
+    Why: a head cell is 1 m and a pedestrian 0.6 m, so a centre regressed 0.3 m off misses
+    IoU 0.25; the returns say where the person is (supervised, bench preset: pedestrians'
+    max recall 28.4 -> 33.3 %).
+    """
+    out = np.array(boxes, np.float64).reshape(-1, 7)
+    if frame.tree is None:
+        return out
+    for k in np.flatnonzero(np.asarray(small, bool)):
+        if not math.isfinite(ground[k]):
+            continue
+        c = out[k, :2].copy()
+        for _ in range(RECENTRE_STEPS):
+            idx = frame.tree.query_ball_point(c, RECENTRE_RADIUS)
+            p = frame.points[np.sort(np.asarray(idx, np.int64))] if idx else np.zeros((0, 3))
+            p = p[(p[:, 2] > ground[k] + RECENTRE_BAND[0]) & (p[:, 2] < ground[k] + RECENTRE_BAND[1])]
+            if len(p) < RECENTRE_MIN_POINTS:
+                break
+            c = p[:, :2].mean(0)
+        else:
+            r = math.hypot(c[0], c[1])
+            out[k, :2] = c + (RECENTRE_BACK / r) * c if r > 0 else c
+    return out
+
+
 def fit(features: np.ndarray, targets: np.ndarray) -> list | None:
     """Ridge fits of each target column (e.g. bottom and top above the ground); ``None``
     when too few samples.
