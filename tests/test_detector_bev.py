@@ -366,17 +366,22 @@ def test_second_stage_refits_extents(scene, trained, tmp_path):
     assert np.any(on[:, 1:] > off[:, 1:] + 1e-3)
 
 
+def _on_and_off(scene, trained, tmp_path, **option):
+    """(frame, labels with ``option``, labels without) of the test split, same checkpoint."""
+    _, ckpt, off_dir = trained
+    pred = tmp_path / "on"
+    get_detector("bev", **option, **FAST).predict(scene, "test", ckpt, pred)
+    for f in Dataset(scene).split("test"):
+        yield f, read_labels(pred / f"{f}.txt"), read_labels(off_dir / f"{f}.txt")
+
+
 def test_second_stage_moves_boxes_to_hold_their_returns(scene, trained, tmp_path):
     """contain=True: the same boxes as the default (off) on the same checkpoint but for their
     BEV centres, each moved only where that box left some of its inner returns out, and then
     holding all of them (brute force with points_in_boxes)."""
-    _, ckpt, off_dir = trained
-    pred = tmp_path / "on"
-    get_detector("bev", contain=True, **FAST).predict(scene, "test", ckpt, pred)
     ds = Dataset(scene)
     moved = 0
-    for f in ds.split("test"):
-        on, off = read_labels(pred / f"{f}.txt"), read_labels(off_dir / f"{f}.txt")
+    for f, on, off in _on_and_off(scene, trained, tmp_path, contain=True):
         assert len(on) == len(off)
         if not len(on):
             continue
@@ -411,13 +416,9 @@ def test_second_stage_recentres_small_boxes_on_their_returns(scene, trained, tmp
     """recentre=True: on the same checkpoint, the vehicles are the default's (off), and each
     small box is the default's moved as bev_refine.recentre moves it (within the files'
     centimetres), NMS dropping any that then overlap a better one."""
-    _, ckpt, off_dir = trained
-    pred = tmp_path / "on"
-    get_detector("bev", recentre=True, **FAST).predict(scene, "test", ckpt, pred)
     ds = Dataset(scene)
     moved = 0
-    for f in ds.split("test"):
-        on, off = read_labels(pred / f"{f}.txt"), read_labels(off_dir / f"{f}.txt")
+    for f, on, off in _on_and_off(scene, trained, tmp_path, recentre=True):
         if not len(off):
             assert not len(on)
             continue
