@@ -20,10 +20,24 @@ from __future__ import annotations
 
 import numpy as np
 
+from modest_bench.errors import DataError
 from modest_bench.geometry import corners_lidar, in_camera_fov
 from modest_bench.kitti import Calib
 
 RULES = ("corners-all", "corners-front", "centre")
+#: what a user may ask for: a rule, or ``label_2`` (the one the data's label_2 was kept by)
+VIEW_RULES = ("label_2", *RULES)
+
+
+def data_rule(rule: str, ds) -> str:
+    """``rule`` with ``label_2`` resolved to the data's ``label_2_rule`` (``meta.json``;
+    ``centre`` where it names none) of the :class:`~modest_bench.dataset.Dataset` ``ds``."""
+    if rule != "label_2":
+        return rule
+    rule = ds.meta.get("label_2_rule", "centre")
+    if rule not in RULES:
+        raise DataError(f"{ds.root / 'meta.json'}: unknown label_2_rule {rule!r}; one of {', '.join(RULES)}")
+    return rule
 
 
 def label_2_mask(boxes, calib: Calib, image_size, rule: str = "corners-all") -> np.ndarray:

@@ -24,7 +24,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from .converters.fov import RULES as FOV_RULES
+from .converters.fov import VIEW_RULES
 from .errors import ConfigError, ContractError
 from .io_utils import atomic_dir
 
@@ -131,8 +131,8 @@ class PseudoLabels:
             raise ConfigError(f"pseudo-label length_prior_rounds must be None or an int >= 1. Got {k!r} instead.")
         if k is not None and not self.length_prior:
             raise ConfigError("pseudo-label length_prior_rounds needs length_prior=True")
-        if self.fov_rule not in ("label_2", *FOV_RULES):
-            raise ConfigError(f"pseudo-label fov_rule must be one of {', '.join(('label_2', *FOV_RULES))}. "
+        if self.fov_rule not in VIEW_RULES:
+            raise ConfigError(f"pseudo-label fov_rule must be one of {', '.join(VIEW_RULES)}. "
                               f"Got {self.fov_rule!r} instead.")
         q = self.quota_round
         if q is not None and (isinstance(q, bool) or not isinstance(q, int) or q < 0):

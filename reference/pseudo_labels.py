@@ -49,8 +49,7 @@ from numba import njit
 from modest_bench.dataset import Dataset
 from modest_bench.errors import ConfigError, ContractError, DataError, check_param
 from modest_bench.executors import map_frames
-from modest_bench.converters.fov import RULES as FOV_RULES
-from modest_bench.converters.fov import label_2_mask
+from modest_bench.converters.fov import VIEW_RULES, data_rule, label_2_mask
 from modest_bench.geometry import labels_to_lidar, points_in_boxes
 from modest_bench.io_utils import atomic_dir, check_replaceable
 from modest_bench.iou import nms_bev
@@ -399,7 +398,7 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                             min_score: float = 0.0, workers: int | None = None, executor: str = "local",
                             ray_address: str | None = None, overwrite: bool = False, fast: bool = True,
                             progress: bool = True, fov: bool = True, min_score_small: float | None = None,
-                                        quota=None, quota_min_score: float = 0.1, min_height_small: float | None = None,
+                            quota=None, quota_min_score: float = 0.1, min_height_small: float | None = None,
                             length_prior: bool = False, fov_rule: str = "centre") -> dict:
     """:func:`filter_pseudo_labels`, returning ``{"out": Path, "frames": n, "totals": {...},
     "without_pp": [frames that had no PP score], "cell_floors": [...] or None,
@@ -426,13 +425,9 @@ def run_pseudo_label_filter(data, pred_dir, out_dir, split: str = "train", use_p
                 min_height_small is None or (isinstance(min_height_small, num) and math.isfinite(min_height_small)
                                              and min_height_small >= 0), "None or a float >= 0", owner)
     check_param("length_prior", length_prior, isinstance(length_prior, bool), "True or False", owner)
-    check_param("fov_rule", fov_rule, fov_rule in ("label_2", *FOV_RULES), " or ".join(("label_2", *FOV_RULES)),
-                owner)
+    check_param("fov_rule", fov_rule, fov_rule in VIEW_RULES, " or ".join(VIEW_RULES), owner)
     ds = Dataset(data)
-    if fov_rule == "label_2":
-        fov_rule = ds.meta.get("label_2_rule", "centre")
-        if fov_rule not in FOV_RULES:
-            raise DataError(f"{ds.root / 'meta.json'}: unknown label_2_rule {fov_rule!r}; one of {', '.join(FOV_RULES)}")
+    fov_rule = data_rule(fov_rule, ds)
     pred_dir, out_dir = Path(pred_dir), Path(out_dir)
     if not pred_dir.is_dir():
         raise ContractError("prediction folder is missing", pred_dir)

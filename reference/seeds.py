@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from modest_bench.converters.fov import RULES as FOV_RULES
+from modest_bench.converters.fov import VIEW_RULES, data_rule
 from modest_bench.dataset import Dataset
 from modest_bench.errors import ConfigError, ContractError, DataError, check_param
 from modest_bench.executors import map_frames
@@ -124,8 +124,7 @@ class SeedParams:
         check_param("edge_choice", self.edge_choice, self.edge_choice in box_fit.EDGE_CHOICES,
                     f"one of {box_fit.EDGE_CHOICES}", owner)
         check_param("box_bottom", self.box_bottom, self.box_bottom in BOX_BOTTOMS, f"one of {BOX_BOTTOMS}", owner)
-        rules = ("label_2", *FOV_RULES)
-        check_param("fov_rule", self.fov_rule, self.fov_rule in rules, f"one of {rules}", owner)
+        check_param("fov_rule", self.fov_rule, self.fov_rule in VIEW_RULES, f"one of {VIEW_RULES}", owner)
         for name in ("ground_threshold", "graph_radius", "eps", "d0", "angle_step_deg"):
             v = getattr(self, name)
             check_param(name, v, isinstance(v, (int, float)) and v > 0, "a float in (0, inf)", owner)
@@ -434,8 +433,7 @@ def generate_seeds(data, out, variant: str = "modest", split: str = "train", wor
     if "ground_z_max" not in params:
         params["ground_z_max"] = ground.Z_MAX_NUSCENES if ds.dataset == "nuscenes" else ground.Z_MAX_LYFT
     p = SeedParams.for_variant(variant, seed=seed, **params)
-    if p.fov_rule == "label_2":
-        p = replace(p, fov_rule=ds.meta.get("label_2_rule", "centre"))
+    p = replace(p, fov_rule=data_rule(p.fov_rule, ds))
     split_ids = ds.split(split)
     if frames is None:
         frames = split_ids

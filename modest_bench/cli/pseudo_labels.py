@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from ..converters.fov import VIEW_RULES
+
 from .options import data_option, executor_options, split_option
 
 
@@ -42,7 +44,7 @@ from .options import data_option, executor_options, split_option
 @click.option("--no-fov-filter", "no_fov", is_flag=True,
               help="Keep boxes outside the camera view too (the authors keep only those whose "
                    "centre projects into the image).")
-@click.option("--fov-rule", type=click.Choice(["centre", "label_2", "corners-all", "corners-front"]),
+@click.option("--fov-rule", type=click.Choice(VIEW_RULES),
               default="centre", show_default=True,
               help="Which boxes are in the camera view: the box centre projects into the image (the "
                    "authors'), or the rule the data's label_2 kept its objects by (label_2, from "

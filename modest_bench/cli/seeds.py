@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from ..converters.fov import VIEW_RULES
+
 from .options import data_option, executor_options, seed_option, split_option
 
 
@@ -26,7 +28,7 @@ from .options import data_option, executor_options, seed_option, split_option
 @click.option("--legacy", is_flag=True,
               help="modest-bench's rules before the authors' code became the reference: 30 m ground disc, "
                    "ground removed everywhere, no cluster range, bottoms at min(plane, lowest point).")
-@click.option("--fov-rule", type=click.Choice(["centre", "label_2", "corners-all", "corners-front"]),
+@click.option("--fov-rule", type=click.Choice(VIEW_RULES),
               default="centre", show_default=True,
               help="Which seeds are in the camera view: the box centre projects into the image (the "
                    "authors'), or the rule the data's label_2 kept its objects by (label_2, from "

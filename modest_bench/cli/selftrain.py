@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import click
 
+from ..converters.fov import VIEW_RULES
+
 from .options import data_option, executor_options, seed_option
 from .train import detector_options
 
@@ -52,7 +54,7 @@ from .train import detector_options
 @click.option("--no-fov-filter", "no_fov", is_flag=True,
               help="Pseudo-labels keep boxes outside the camera view too (the authors keep only those "
                    "whose centre projects into the image).")
-@click.option("--fov-rule", type=click.Choice(["centre", "label_2", "corners-all", "corners-front"]), default=None,
+@click.option("--fov-rule", type=click.Choice(VIEW_RULES), default=None,
               help="Which boxes the pseudo-labels' camera-view filter keeps: the box centre projects "
                    "into the image (centre, the authors'), or the rule the data's label_2 kept its "
                    "objects by (label_2), which keeps the objects at the image's edge the test set "

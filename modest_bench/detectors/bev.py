@@ -46,7 +46,7 @@ def _import_torch():
 
 DEVICES = ("auto", "cpu", "cuda")
 #: which boxes are in view (:attr:`BEVDetector.fov_rule`)
-FOV_RULES = ("label_2", *fov.RULES)
+FOV_RULES = fov.VIEW_RULES
 
 
 def resolve_device(device: str) -> str:
@@ -336,12 +336,7 @@ class BEVDetector:
                 "calib": calib, "image_size": image_size, "fov_rule": self._data_fov_rule(ds)}
 
     def _data_fov_rule(self, ds: Dataset) -> str:
-        if self.fov_rule != "label_2":
-            return self.fov_rule
-        rule = ds.meta.get("label_2_rule", "centre")
-        if rule not in fov.RULES:
-            raise DataError(f"{ds.root / 'meta.json'}: unknown label_2_rule {rule!r}; one of {', '.join(fov.RULES)}")
-        return rule
+        return fov.data_rule(self.fov_rule, ds)
 
     def _sample(self, fr: dict, rng: np.random.Generator | None, database=None):
         g = self.grid
@@ -549,10 +544,8 @@ class BEVDetector:
                             boxes = bev_refine.recentre(pf, boxes, ground, small)
                             # two proposals may have found the same person (a vehicle is not
                             # theirs to suppress)
-                            idx = np.flatnonzero(small)
-                            drop = np.setdiff1d(idx, idx[rotated_nms(boxes[idx][:, [0, 1, 3, 4, 6]], scores[idx],
-                                                                     self.nms_iou)])
-                            keep = np.setdiff1d(np.arange(len(boxes)), drop)
+                            keep, idx = ~small, np.flatnonzero(small)
+                            keep[idx[rotated_nms(boxes[idx][:, [0, 1, 3, 4, 6]], scores[idx], self.nms_iou)]] = True
                             boxes, scores = boxes[keep], scores[keep]
                     preds[fr["id"]] = self._frame_labels(fr, boxes, scores)
                 bar.update(len(batch))
