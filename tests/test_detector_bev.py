@@ -128,6 +128,30 @@ def test_focal_loss_normalises_each_heatmap_by_its_own_peaks():
     torch.testing.assert_close(focal_loss(logits[:, 1:], target[:, 1:], weight), hand)
 
 
+def test_peaks_take_each_heatmaps_own_window():
+    """bev_model.peaks against brute force (a cell is a peak when no cell of its k x k window,
+    inside the map, is higher), with ties, a window per map, 1 keeping every cell."""
+    from modest_bench.detectors.bev_model import peaks
+
+    rng = np.random.default_rng(3)
+    heat = np.round(rng.random((2, 3, 9, 11)), 1).astype(np.float32)   # rounding makes ties
+
+    def brute(h, k):
+        out = np.zeros(h.shape, bool)
+        r = k // 2
+        for i in range(h.shape[0]):
+            for j in range(h.shape[1]):
+                out[i, j] = h[i, j] >= h[max(0, i - r):i + r + 1, max(0, j - r):j + r + 1].max()
+        return out
+
+    for kernels in ((3,), (3, 1), (3, 5), (1, 3)):
+        got = peaks(torch.from_numpy(heat), kernels).numpy()
+        for b in range(2):
+            for g in range(3):
+                np.testing.assert_array_equal(got[b, g], brute(heat[b, g], kernels[min(g, len(kernels) - 1)]))
+    assert peaks(torch.from_numpy(heat), (3, 1)).numpy()[:, 1:].all()
+
+
 def test_neighbour_cells_regress_the_same_box():
     """With reg_radius 1 a peak one cell off the centre decodes to the very box; where two
     boxes are neighbours, each keeps its own centre cell."""
@@ -439,6 +463,26 @@ def test_second_stage_recentres_small_boxes_on_their_returns(scene, trained, tmp
     assert "recentre" not in get_detector("bev").config() and get_detector("bev", recentre=True).config()["recentre"]
 
 
+def test_small_peak_kernel_one_adds_the_small_maps_other_cells(scene, trained, tmp_path):
+    """small_peak_kernel=1, with the view filter, NMS and the second stage off so that every
+    candidate is written: the default's boxes all again (its candidates are a subset), and
+    more (the small map's cells that are not 3x3 peaks)."""
+    _, ckpt, _ = trained
+    raw = dict(FAST, fov_filter=False, refine=False, nms_iou=1.0, max_objects=100_000)
+    for name, k in (("k3", 3), ("k1", 1)):
+        get_detector("bev", small_peak_kernel=k, **raw).predict(scene, "test", ckpt, tmp_path / name)
+    extra = 0
+    for f in Dataset(scene).split("test"):
+        k3 = (tmp_path / "k3" / f"{f}.txt").read_text().splitlines()
+        k1 = (tmp_path / "k1" / f"{f}.txt").read_text().splitlines()
+        assert set(k3) <= set(k1), f
+        extra += len(k1) - len(k3)
+    assert extra > 0
+    assert "small_peak_kernel" not in get_detector("bev").config()
+    assert get_detector("bev", small_peak_kernel=1).config()["small_peak_kernel"] == 1
+    assert "small_peak_kernel" not in get_detector("bev", small_peak_kernel=1, small_area=0).config()
+
+
 def test_predictions_follow_the_contract(scene, trained):
     _, _, pred = trained
     frames = (scene / "ImageSets" / "test.txt").read_text().split()
@@ -562,6 +606,8 @@ def test_bad_options_are_config_errors():
         get_detector("bev", epochz=3)
     with pytest.raises(ConfigError, match="x_range"):
         get_detector("bev", x_range="far")
+    with pytest.raises(ConfigError, match="'small_peak_kernel' parameter .*one of 1, 3, 5, 7"):
+        get_detector("bev", small_peak_kernel=2)
 
 
 def test_missing_label_file_names_it(scene, tmp_path):

@@ -183,6 +183,10 @@ class BEVDetector:
         returns (:func:`~.bev_refine.recentre`), then NMS among them again: a 1 m head cell places a
         0.6 m pedestrian's centre too coarsely for IoU 0.25. Off by default (see the README
         for what it measured).
+    small_peak_kernel : int
+        The window (cells, odd) over which a cell of the small heatmap must be the maximum to
+        be a candidate; 1 makes every cell above ``score_threshold`` one, left to NMS. Two
+        people a metre apart are one 3x3 peak on the 1 m head cells; vehicles keep 3.
     device : str
         ``auto`` (CUDA when torch sees one, else CPU), ``cpu`` or ``cuda``. CPU runs are
         bit-reproducible; CUDA runs are seeded but may differ in the last bits.
@@ -236,7 +240,7 @@ class BEVDetector:
                  heading: str = "axis",
                  refine: bool = True, refine_frames: int = 120, refine_on_ground: bool = True,
                  refine_extents: bool = True, extent_floor: bool = True, contain: bool = False,
-                 recentre: bool = False,
+                 recentre: bool = False, small_peak_kernel: int = 3,
                  device: str = "auto", progress: bool = True):
         check_param("epochs", epochs, isinstance(epochs, int) and epochs >= 1, "an int >= 1", OWNER)
         check_param("batch_size", batch_size, isinstance(batch_size, int) and batch_size >= 1, "an int >= 1", OWNER)
@@ -286,6 +290,10 @@ class BEVDetector:
         self.refine_on_ground, self.refine_extents = bool(refine_on_ground), bool(refine_extents)
         self.extent_floor, self.contain = bool(extent_floor), bool(contain)
         self.recentre = bool(recentre)
+        check_param("small_peak_kernel", small_peak_kernel,
+                    isinstance(small_peak_kernel, int) and not isinstance(small_peak_kernel, bool)
+                    and small_peak_kernel in (1, 3, 5, 7), "one of 1, 3, 5, 7", OWNER)
+        self.small_peak_kernel = small_peak_kernel
 
     @property
     def heads(self) -> int:
@@ -310,7 +318,9 @@ class BEVDetector:
                 # without them) stay valid
                 **({"contain": True} if self.refine and self.contain else {}),
                 **({"recentre": True} if self.refine and self.recentre else {}),
-                **({"gt_sampling": self.gt_sampling} if self.gt_sampling else {})}
+                **({"gt_sampling": self.gt_sampling} if self.gt_sampling else {}),
+                **({"small_peak_kernel": self.small_peak_kernel}
+                   if self.heads == 2 and self.small_peak_kernel != 3 else {})}
 
     # ------------------------------------------------------------------ data
     def _load_frame(self, ds: Dataset, fid: str, labels_dir: Path | None):
@@ -461,7 +471,7 @@ class BEVDetector:
                 feats = torch.from_numpy(np.stack([bev_features(fr["points"], grid) for fr in batch]))
                 heat_logits, reg = model(feats.to(device))
                 heat = torch.sigmoid(heat_logits)
-                pk = peaks(heat)
+                pk = peaks(heat, (3, self.small_peak_kernel)[:heat.shape[1]])
                 heat, reg, pk = heat.cpu().numpy(), reg.cpu().numpy(), pk.cpu().numpy()
                 for b, fr in enumerate(batch):
                     yield (fr, *det._frame_boxes(fr, heat[b], reg[b], pk[b]))

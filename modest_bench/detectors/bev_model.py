@@ -73,7 +73,12 @@ def reg_loss(pred, target, mask):
     return (F.l1_loss(pred * m, target * m, reduction="sum")) / n
 
 
-def peaks(heat, kernel: int = 3):
-    """Bool mask of local maxima of ``heat`` (B, G, H, W) over a ``kernel`` window, per map."""
-    mx = F.max_pool2d(heat, kernel, 1, kernel // 2)
-    return heat.eq(mx)
+def peaks(heat, kernels=(3,)):
+    """Bool mask of local maxima of ``heat`` (B, G, H, W), map g over a ``kernels[g]`` window
+    (the last kernel for the maps past the list; a window of 1 keeps every cell)."""
+    out = []
+    for g in range(heat.shape[1]):
+        k = kernels[min(g, len(kernels) - 1)]
+        h = heat[:, g:g + 1]
+        out.append(h.eq(F.max_pool2d(h, k, 1, k // 2)))
+    return torch.cat(out, 1)
