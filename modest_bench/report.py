@@ -29,6 +29,19 @@ def label_quality_table(result: dict, iou: str = "0.25") -> str:
     return _markdown(result, "label_quality", iou, "labels")
 
 
+def false_label_table(result: dict, iou: str = "0.25", rng: str = "0-80") -> str:
+    """One row a label set: its false labels by what they lie on, all and small ones."""
+    lines = ["| labels | false on a GT object | false on nothing | small labels | small precision "
+             "| small false on a GT object | small false on nothing |", "|---|---|---|---|---|---|---|"]
+    for name, m in result["methods"].items():
+        lq = m["label_quality_bev"][iou][rng]
+        sm = lq["small"]
+        p = "-" if sm["precision"] is None else f"{sm['precision']:.1f}"
+        lines.append(f"| {name} | {lq['false_on_gt']} | {lq['false_on_nothing']} | {sm['n_pred']} | {p} "
+                     f"| {sm['false_on_gt']} | {sm['false_on_nothing']} |")
+    return "\n".join(lines) + "\n"
+
+
 def max_recall_table(result: dict, iou: str = "0.25") -> str:
     return _markdown(result, "max_recall", iou, "method")
 
@@ -187,6 +200,10 @@ def write_report(out, data, seeds: dict, work, rounds: int, scenes: int = 3, tim
     md += ["", "## Table 1: detection on test, AP_BEV / AP_3D, IoU 0.25", "", ap_table(test, "0.25"),
            "## The same at IoU 0.5", "", ap_table(test, "0.5"),
            "## Label quality on train: precision / recall at BEV IoU 0.25", "", label_quality_table(quality, "0.25"),
+           "What the false labels (unmatched at BEV IoU 0.25, 0-80 m) lie on: a GT object (a piece of "
+           "one, a box placed off it, a duplicate) or nothing (clutter the PP score kept). Small: "
+           "footprint under 1.5 m², the labels that teach a detector people.", "",
+           false_label_table(quality),
            "## Label boxes on train: mean error vs GT, m (matched boxes)", "",
            "Bottom / height: a positive bottom floats above the ground, a negative height is too short; "
            "errors that grow from round to round pull AP_3D down while AP_BEV rises.", "",

@@ -47,6 +47,19 @@ def test_report_rows_are_the_evaluators_numbers(demo_out):
     assert quality["methods"]["MODEST seeds"]["label_quality_bev"]["0.25"]["0-80"] == q
     assert q["precision"] > 0
     assert f"| MODEST seeds | " in report and f"{q['precision']:.1f} / {q['recall']:.1f} |" in report
+    # what the false seeds lie on: the small ones counted from the files themselves (KITTI
+    # w, l, z), the false ones split without loss, the report's row the evaluator's
+    small = 0
+    for f in (demo_out / "seeds" / "modest").glob("*.txt"):
+        for line in f.read_text().splitlines():
+            v = line.split()
+            small += float(v[9]) * float(v[10]) < 1.5 and 0 <= float(v[13]) < 80
+    assert q["small"]["n_pred"] == small > 0
+    assert q["false_on_gt"] + q["false_on_nothing"] == q["n_pred"] - q["tp_pred"]
+    sm = q["small"]
+    assert sm["false_on_gt"] + sm["false_on_nothing"] == sm["n_pred"] - sm["tp_pred"]
+    assert (f"| MODEST seeds | {q['false_on_gt']} | {q['false_on_nothing']} | {sm['n_pred']} | "
+            f"{sm['precision']:.1f} | {sm['false_on_gt']} | {sm['false_on_nothing']} |") in report
     for png in ("pp_histogram.png", "ap_vs_round.png"):
         assert (demo_out / "figures" / png).stat().st_size > 1000
 

@@ -161,6 +161,29 @@ def test_label_quality_and_max_recall_by_class():
     assert (lq["tp_pred"], lq["n_pred"], lq["tp_gt"], lq["n_gt"]) == (2, 4, 2, 3)
 
 
+def test_label_quality_says_what_the_false_boxes_lie_on():
+    """Hand-worked: the unmatched boxes split into those overlapping a GT box (a piece of a
+    car, a person's box placed 0.5 m off) and those on nothing, overall and for the small
+    boxes (footprint under 1.5 m^2), per range."""
+    g = boxes([(0, 10, 4, 2), (20, 20, 0.7, 0.7)], types=["Car", "Pedestrian"])
+    d = boxes([(0, 10, 4, 2),          # the car: matched
+               (1.5, 10, 0.6, 0.6),    # small, on the car: false, on a GT
+               (20, 20, 0.6, 0.6),     # the pedestrian: matched
+               (30, 40, 0.6, 0.6),     # small, on nothing, at 30-50 m
+               (-10, 10, 4, 2),        # a car on nothing
+               (20.5, 20, 0.6, 0.6)])  # small, overlapping the pedestrian by too little
+    lq = run([g], [d])[0]["label_quality_bev"]["0.25"]
+    a = lq["0-80"]
+    assert (a["tp_pred"], a["n_pred"], a["false_on_gt"], a["false_on_nothing"]) == (2, 6, 2, 2)
+    assert a["small"] == {"precision": 25.0, "tp_pred": 1, "n_pred": 4, "false_on_gt": 2, "false_on_nothing": 1}
+    near, mid = lq["0-30"], lq["30-50"]
+    assert (near["false_on_gt"], near["false_on_nothing"]) == (2, 1)
+    assert near["small"] == {"precision": 100 / 3, "tp_pred": 1, "n_pred": 3, "false_on_gt": 2, "false_on_nothing": 0}
+    assert mid["small"] == {"precision": 0.0, "tp_pred": 0, "n_pred": 1, "false_on_gt": 0, "false_on_nothing": 1}
+    assert lq["50-80"]["small"] == {"precision": None, "tp_pred": 0, "n_pred": 0, "false_on_gt": 0,
+                                    "false_on_nothing": 0}
+
+
 def test_all_equal_scores_for_label_sets():
     """Without scores every box scores 1: every threshold is 1, so precision is the
     same at every sample point up to the recall reached."""

@@ -182,14 +182,34 @@ def slow_evaluate(gt, pred, frames, protocol, classes=None):
                 rec["all"][rname] = 100.0 * tot[0] / tot[1] if tot[1] else None
                 if metric == "bev":
                     tpp = tpg = npred = ngt = 0
-                    for ov, ig, idt, sc, _ in data:
+                    # what the unmatched boxes lie on (any GT overlap), all / small ones
+                    kinds = {"all": [0, 0, 0, 0], "small": [0, 0, 0, 0]}  # tp, n, on GT, on nothing
+                    for (ov, ig, idt, sc, _), fr in zip(data, per_frame):
                         gm, dm = greedy_one_to_one(ov, ig, idt, thr)
                         tpg += sum(1 for i in gm if ig[i] == 0)
                         tpp += sum(1 for j in dm if idt[j] == 0)
                         ngt += sum(1 for v in ig if v == 0)
                         npred += sum(1 for v in idt if v == 0)
+                        for j in range(len(idt)):
+                            if idt[j] != 0:
+                                continue
+                            groups = ["all"] + (["small"] if fr["pb"][j, 3] * fr["pb"][j, 5] < 1.5 else [])
+                            for gname in groups:
+                                k = kinds[gname]
+                                k[1] += 1
+                                if j in dm:
+                                    k[0] += 1
+                                elif any(ov[j, i] > 0 for i in range(ov.shape[1])):
+                                    k[2] += 1
+                                else:
+                                    k[3] += 1
+                    sm = kinds["small"]
                     lq[rname] = {"precision": 100.0 * tpp / npred if npred else None,
-                                 "recall": 100.0 * tpg / ngt if ngt else None}
+                                 "recall": 100.0 * tpg / ngt if ngt else None,
+                                 "false_on_gt": kinds["all"][2], "false_on_nothing": kinds["all"][3],
+                                 "small": {"precision": 100.0 * sm[0] / sm[1] if sm[1] else None,
+                                           "tp_pred": sm[0], "n_pred": sm[1],
+                                           "false_on_gt": sm[2], "false_on_nothing": sm[3]}}
             out[f"max_recall_{metric}"][key] = rec
             if metric == "bev":
                 out.setdefault("label_quality_bev", {})[key] = lq

@@ -151,6 +151,21 @@ def _pct(num, den):
     return None if den == 0 else float(100.0 * num / den)
 
 
+#: footprint (m^2) under which a box counts as small: pedestrians, cyclists (the bev
+#: detector's second heatmap)
+SMALL_AREA = 1.5
+
+
+def _false_kinds(matched, on_gt, sel) -> dict:
+    fp = sel & ~matched
+    return {"false_on_gt": int((fp & on_gt).sum()), "false_on_nothing": int((fp & ~on_gt).sum())}
+
+
+def _small_quality(matched, on_gt, sel) -> dict:
+    tp, n = int((matched & sel).sum()), int(sel.sum())
+    return {"precision": _pct(tp, n), "tp_pred": tp, "n_pred": n, **_false_kinds(matched, on_gt, sel)}
+
+
 def score_split(split: SplitBoxes, protocol: Protocol) -> tuple[dict, dict]:
     """Every metric of the protocol for one method.
 
@@ -166,7 +181,11 @@ def score_split(split: SplitBoxes, protocol: Protocol) -> tuple[dict, dict]:
         on an empty denominator) of a greedy one-to-one matching by descending BEV
         IoU > iou, scores ignored (every box counts, as for seeds and pseudo-labels),
         with the counts ``tp_pred, n_pred, tp_gt, n_gt``. In soft mode a box in range
-        that matches one just outside counts as matched.
+        that matches one just outside counts as matched. What the unmatched boxes lie on:
+        ``false_on_gt`` overlap a GT box (BEV IoU > 0: misplaced, a duplicate or a piece
+        of an object), ``false_on_nothing`` overlap none. ``small``: the same
+        (``precision, tp_pred, n_pred, false_on_gt, false_on_nothing``) for the boxes with a
+        footprint under :data:`SMALL_AREA`, the people a detector's labels teach it.
     curves
         ``[metric][iou][range] = {"precision": [41], "recall": [41], "thresholds": [T]}``:
         the precision envelope and recall at the score thresholds (zero past T).
@@ -182,6 +201,9 @@ def score_split(split: SplitBoxes, protocol: Protocol) -> tuple[dict, dict]:
             summary[f"ap_{m}_{interp}"] = {}
         summary[f"max_recall_{m}"] = {}
     summary["label_quality_bev"] = {}
+    dt_small = split.dt_boxes[:, 3] * split.dt_boxes[:, 5] < SMALL_AREA
+    on_gt = np.zeros(split.n_dt, bool)
+    on_gt[matching.candidates_from_blocks(split.bev, split.blk_off, split.gt_off, split.dt_off, 0.0)[1]] = True
     for m in METRICS:
         iou_flat = split.bev if m == "bev" else split.d3
         for thr in protocol.iou:
@@ -215,7 +237,9 @@ def score_split(split: SplitBoxes, protocol: Protocol) -> tuple[dict, dict]:
                                  "recall": _pct(int(gm[valid].sum()), n_gt),
                                  "tp_pred": int(dm[dflag == 0].sum()),
                                  "tp_gt": int(gm[valid].sum()),
-                                 "n_pred": n_pred, "n_gt": n_gt}
+                                 "n_pred": n_pred, "n_gt": n_gt,
+                                 **_false_kinds(dm, on_gt, dflag == 0),
+                                 "small": _small_quality(dm, on_gt, (dflag == 0) & dt_small)}
             summary[f"max_recall_{m}"][key] = recall
             if m == "bev":
                 summary["label_quality_bev"][key] = lq
