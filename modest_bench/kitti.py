@@ -21,6 +21,10 @@ from .io_utils import read_text, write_bytes, write_text
 #: KITTI classes kept as ground truth, and the grouped class of each source category.
 GT_CLASSES = ("Car", "Truck", "Pedestrian", "Cyclist")
 DYNAMIC = "Dynamic"
+#: footprint (m^2) under which a box counts as small: people and bicycles, the boxes the
+#: ``bev`` detector puts on its second heatmap (its ``small_area``), the pseudo-label
+#: filters' small group and the evaluator's small labels
+SMALL_AREA = 1.5
 FRAME_ID_RE = re.compile(r"^[0-9A-Za-z_-]+$")
 
 

@@ -53,7 +53,7 @@ from modest_bench.converters.fov import VIEW_RULES, data_rule, label_2_mask
 from modest_bench.geometry import labels_to_lidar, points_in_boxes
 from modest_bench.io_utils import atomic_dir, check_replaceable
 from modest_bench.iou import nms_bev
-from modest_bench.kitti import DYNAMIC, Labels, read_labels
+from modest_bench.kitti import DYNAMIC, SMALL_AREA, Labels, read_labels
 
 from .pp_score import load_pp_score, read_manifest
 
@@ -61,9 +61,6 @@ __all__ = ["pseudo_label_keep_reference", "pseudo_label_keep", "filter_frame", "
            "run_pseudo_label_filter", "quota_cells", "cell_floors_of", "quota_band_names", "label_quota", "quota_floors",
            "length_prior_length", "apply_length_prior"]
 
-#: footprint (m^2) under which ``min_score_small`` applies: people and bicycles, the boxes
-#: the ``bev`` detector puts on its second heatmap (its ``small_area``)
-SMALL_AREA = 1.5
 #: camera-depth bands (m) of the label quota: the evaluation's ranges, and what lies past them
 QUOTA_BANDS = (30.0, 50.0, 80.0)
 

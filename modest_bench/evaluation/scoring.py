@@ -13,6 +13,7 @@ import numpy as np
 from numba import njit
 
 from ..iou import _bev_inter, _iou_from_inter, camera_to_bev
+from ..kitti import SMALL_AREA
 from . import matching
 from .protocol import Protocol, iou_label, range_label
 
@@ -151,11 +152,6 @@ def _pct(num, den):
     return None if den == 0 else float(100.0 * num / den)
 
 
-#: footprint (m^2) under which a box counts as small: pedestrians, cyclists (the bev
-#: detector's second heatmap)
-SMALL_AREA = 1.5
-
-
 def _false_kinds(matched, on_gt, sel) -> dict:
     fp = sel & ~matched
     return {"false_on_gt": int((fp & on_gt).sum()), "false_on_nothing": int((fp & ~on_gt).sum())}
@@ -185,7 +181,7 @@ def score_split(split: SplitBoxes, protocol: Protocol) -> tuple[dict, dict]:
         ``false_on_gt`` overlap a GT box (BEV IoU > 0: misplaced, a duplicate or a piece
         of an object), ``false_on_nothing`` overlap none. ``small``: the same
         (``precision, tp_pred, n_pred, false_on_gt, false_on_nothing``) for the boxes with a
-        footprint under :data:`SMALL_AREA`, the people a detector's labels teach it.
+        footprint under :data:`~modest_bench.kitti.SMALL_AREA`, the people a detector's labels teach it.
     curves
         ``[metric][iou][range] = {"precision": [41], "recall": [41], "thresholds": [T]}``:
         the precision envelope and recall at the score thresholds (zero past T).
