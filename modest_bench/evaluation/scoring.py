@@ -152,14 +152,12 @@ def _pct(num, den):
     return None if den == 0 else float(100.0 * num / den)
 
 
-def _false_kinds(matched, on_gt, sel) -> dict:
-    fp = sel & ~matched
-    return {"false_on_gt": int((fp & on_gt).sum()), "false_on_nothing": int((fp & ~on_gt).sum())}
-
-
-def _small_quality(matched, on_gt, sel) -> dict:
+def _pred_quality(matched, on_gt, sel) -> dict:
+    """Precision of the boxes ``sel`` and what the unmatched ones lie on."""
     tp, n = int((matched & sel).sum()), int(sel.sum())
-    return {"precision": _pct(tp, n), "tp_pred": tp, "n_pred": n, **_false_kinds(matched, on_gt, sel)}
+    fp = sel & ~matched
+    return {"precision": _pct(tp, n), "tp_pred": tp, "n_pred": n,
+            "false_on_gt": int((fp & on_gt).sum()), "false_on_nothing": int((fp & ~on_gt).sum())}
 
 
 def score_split(split: SplitBoxes, protocol: Protocol) -> tuple[dict, dict]:
@@ -227,15 +225,11 @@ def score_split(split: SplitBoxes, protocol: Protocol) -> tuple[dict, dict]:
                 recall["all"][rname] = _pct(int(tp[valid].sum()), int(valid.sum()))
                 if m == "bev":
                     gm, dm = matching.one_to_one(*cand, split.gt_off, gflag, dflag, split.n_dt)
-                    n_pred = int((dflag == 0).sum())
                     n_gt = int(valid.sum())
-                    lq[rname] = {"precision": _pct(int(dm[dflag == 0].sum()), n_pred),
+                    lq[rname] = {**_pred_quality(dm, on_gt, dflag == 0),
                                  "recall": _pct(int(gm[valid].sum()), n_gt),
-                                 "tp_pred": int(dm[dflag == 0].sum()),
-                                 "tp_gt": int(gm[valid].sum()),
-                                 "n_pred": n_pred, "n_gt": n_gt,
-                                 **_false_kinds(dm, on_gt, dflag == 0),
-                                 "small": _small_quality(dm, on_gt, (dflag == 0) & dt_small)}
+                                 "tp_gt": int(gm[valid].sum()), "n_gt": n_gt,
+                                 "small": _pred_quality(dm, on_gt, (dflag == 0) & dt_small)}
             summary[f"max_recall_{m}"][key] = recall
             if m == "bev":
                 summary["label_quality_bev"][key] = lq
