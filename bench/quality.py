@@ -16,6 +16,11 @@ Other modes (cheap on the ``tiny`` / ``demo`` presets):
     python bench/quality.py --mode traversals --preset demo
         paper Fig. 6 (traversals): seed precision / recall with the PP score from the
         first 2, 3, ... traversals
+    python bench/quality.py --mode oracles --work bench-quality/work/modest [--round 10]
+        where a round's distance to supervised comes from: R0 retrained on oracle label
+        sets (modest_bench.oracles: the GT through the rounds' filters with and without the
+        PP filter, the round's labels without their false ones, the PP-filtered GT plus
+        them), each beside the round itself, on the same frames and detector
 """
 
 from __future__ import annotations
@@ -36,12 +41,15 @@ def main(argv=None) -> int:
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--mode", default="demo", choices=["demo", "seeds", "table8", "traversals"])
+    ap.add_argument("--mode", default="demo", choices=["demo", "seeds", "table8", "traversals", "oracles"])
     ap.add_argument("--fmt", default="lyft", choices=["lyft", "nuscenes"])
+    ap.add_argument("--work", default=None, help="oracles: a self-training workspace (default: OUT/work/modest)")
+    ap.add_argument("--round", type=int, default=None, help="oracles: its round (default: the last one done)")
     ap.add_argument("--seed-scenes", type=float, default=0.05, help="table8: fraction of scenes seeded")
     args = ap.parse_args(argv)
     if args.mode != "demo":
-        return {"seeds": seeds_mode, "table8": table8_mode, "traversals": traversals_mode}[args.mode](args)
+        return {"seeds": seeds_mode, "table8": table8_mode, "traversals": traversals_mode,
+                "oracles": oracles_mode}[args.mode](args)
     t0 = time.perf_counter()
     cfg = DemoConfig(preset=args.preset, rounds=args.rounds, workers=args.workers, seed=args.seed)
     report = run_demo(args.out, cfg, log=lambda s: print(f"[{time.perf_counter() - t0:7.0f}s] {s}", file=sys.stderr))
@@ -145,6 +153,57 @@ def table8_mode(args) -> int:
             m = next(iter(r["eval"]["methods"].values()))["ap_bev_r40"]
             cells.append(f"{m['0.25']['0-80']:.1f} / {m['0.5']['0-80']:.1f}")
         print(f"| {'yes' if pp else 'no'} | " + " | ".join(cells) + " |")
+    return 0
+
+
+
+def oracles_mode(args) -> int:
+    from modest_bench.evaluation import evaluate
+    from modest_bench.oracles import SETS, write_oracle_sets
+    from modest_bench.rounds import RoundDir
+    from modest_bench.selftrain import selftrain
+
+    work = Path(args.work or Path(args.out) / "work" / "modest")
+    cfg = json.loads((work / "selftrain.json").read_text())
+    done = [rd.round for rd in RoundDir.all(work) if rd.done.is_file()]
+    r = args.round if args.round is not None else max(done)
+    if r not in done:
+        print(f"{work}: round {r} is not done (done: {done})", file=sys.stderr)
+        return 2
+    out = Path(args.out) / f"oracles_{work.name}_R{r:02d}"
+    sets = out / "labels"
+    if not all((sets / n).is_dir() for n in SETS):
+        write_oracle_sets(work, r, sets, workers=args.workers)
+    det = cfg["detector"]
+    options = dict(det["options"])
+    # bev records its grid as one entry; its constructor takes the grid's fields
+    options.update(options.pop("grid", {}))
+    rows = {n: sets / n for n in SETS}
+    evals = {}
+    for n, labels in rows.items():
+        res = selftrain(cfg["data"], out / n, seeds=labels, rounds=0, detector=det["name"],
+                        detector_options=options, seed=cfg["seed"], workers=args.workers, progress=False)
+        evals[n] = res["rounds"][0]["eval"]
+    rd = RoundDir(work, r)
+    rows[f"R{r}"], evals[f"R{r}"] = rd.labels, json.loads(rd.eval_json.read_text())
+    frames = sorted(p.stem for p in rd.labels.glob("*.txt"))
+    q = evaluate({n: str(d) for n, d in rows.items()}, data=cfg["data"], split="train", frames=frames)["methods"]
+
+    def ap(n, kind, iou):
+        return next(iter(evals[n]["methods"].values()))[kind][iou]["0-80"]
+
+    sup = ap("gt", "ap_bev_r40", "0.25")
+    print(f"Oracle label sets for {work} R{r} ({len(frames)} train frames; detector {det['name']} retrained on "
+          f"each, as R0): labels against GT at BEV IoU 0.25 on the train frames, AP R40 on test, 0-80 m")
+    print("| labels | boxes | P / R | AP_BEV / AP_3D @ 0.25 | @ 0.5 | of gt's AP_BEV @ 0.25 | max recall Ped / Cyc |")
+    print("|---|---|---|---|---|---|---|")
+    for n in rows:
+        lq = q[n]["label_quality_bev"]["0.25"]["0-80"]
+        mr = next(iter(evals[n]["methods"].values()))["max_recall_bev"]["0.25"]
+        print(f"| {n} | {lq['n_pred']:,} | {lq['precision']:.1f} / {lq['recall']:.1f} | "
+              + " | ".join(f"{ap(n, 'ap_bev_r40', i):.1f} / {ap(n, 'ap_3d_r40', i):.1f}" for i in ("0.25", "0.5"))
+              + f" | {100 * ap(n, 'ap_bev_r40', '0.25') / sup:.0f} % | "
+              f"{mr['Pedestrian']['0-80']:.1f} / {mr['Cyclist']['0-80']:.1f} |")
     return 0
 
 
