@@ -3,7 +3,6 @@ shapely, and the sets of a real self-training workspace against the files they c
 
 from __future__ import annotations
 
-import sys
 from collections import Counter
 
 import numpy as np
@@ -15,7 +14,7 @@ from modest_bench.kitti import Labels, read_labels, write_labels
 from modest_bench.oracles import SETS, split_by_gt, write_oracle_sets
 from modest_bench.selftrain import selftrain
 
-from test_plugin_entrypoint import make_plugin
+from test_selftrain import plugin  # noqa: F401  (the tiny detector plug-in, a fixture)
 
 
 def _poly(x, z, l, w, ry):
@@ -70,14 +69,6 @@ def test_split_by_gt_names_a_broken_file(tmp_path):
     (tmp_path / "lab" / "000001.txt").write_text("Dynamic 0 0 0 0 0 0 0 1.5 1.6\n")
     with pytest.raises(ContractError, match="000001.txt"):
         split_by_gt(tmp_path / "lab", tmp_path / "gt", ["000001"])
-
-
-@pytest.fixture()
-def plugin(tmp_path, monkeypatch):
-    root = make_plugin(tmp_path / "site")
-    monkeypatch.syspath_prepend(str(root))
-    yield root
-    sys.modules.pop("mb_tiny_plugin", None)
 
 
 def _boxes(path):
