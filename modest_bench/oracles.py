@@ -63,7 +63,7 @@ def split_by_gt(labels_dir, gt_dir, frames, iou: float = 0.25) -> dict:
 
 
 def _strip_score(line: str) -> str:
-    # the GT sets have no score column; a label file mixes no scored and unscored lines
+    # the GT sets have no score column, and a label file does not mix lines with and without one
     return " ".join(line.split()[:15])
 
 
