@@ -156,7 +156,6 @@ def table8_mode(args) -> int:
     return 0
 
 
-
 def oracles_mode(args) -> int:
     from modest_bench.evaluation import evaluate
     from modest_bench.oracles import SETS, write_oracle_sets

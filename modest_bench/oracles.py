@@ -97,10 +97,9 @@ def write_oracle_sets(work, r: int, out, iou: float = 0.25, workers: int | None 
                                  fov=source.fov, fov_rule=source.fov_rule,
                                  min_height_small=source.min_height_small, workers=workers,
                                  progress=progress)
-            for f in set(split_ids) - set(frames):
-                (tmp / name / f"{f}.txt").unlink()
         for f in set(split_ids) - set(frames):
-            (gt / f"{f}.txt").unlink()
+            for name in ("gt", "gt_view", "gt_pp"):
+                (tmp / name / f"{f}.txt").unlink()
         split = split_by_gt(labels, gt_dir, frames, iou)
         for name in ("labels_true", "gt_pp_false"):
             (tmp / name).mkdir()
